@@ -1,0 +1,44 @@
+//! Level 6: the command line. One file per subcommand; each parses, resolves, calls the library,
+//! and writes its outputs atomically. The only users of clap and anyhow.
+
+mod bench;
+mod embed_text;
+mod features;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Debug, Parser)]
+#[command(name = "storm", version, about = "STORM: task-aware object-centric slots on frozen foundation models")]
+pub struct Cli {
+    /// Compute device: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
+    #[arg(long, global = true, default_value = "cpu")]
+    pub device: String,
+    /// CPU threads for candle's kernels (default: all cores).
+    #[arg(long, global = true)]
+    pub threads: Option<usize>,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Frozen backbone features (DINOv2, CLIP vision, dense CLIP) of images or pixel tensors.
+    Features(features::Args),
+    /// CLIP text embeddings (token ids, hidden states, pooled and projected embeddings).
+    EmbedText(embed_text::Args),
+    /// Speed benchmarks on random-weight models at full size.
+    Bench(bench::Args),
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    if let Some(n) = cli.threads {
+        // candle sizes its gemm and rayon pools from this variable; set before the first op.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    let device = crate::util::device::parse_device(&cli.device)?;
+    match cli.command {
+        Command::Features(a) => features::run(a, &device),
+        Command::EmbedText(a) => embed_text::run(a, &device),
+        Command::Bench(a) => bench::run(a, &device),
+    }
+}

@@ -1,0 +1,3 @@
+//! Level 1: datasets and their on-disk formats. Nothing here knows the models.
+
+pub mod image;

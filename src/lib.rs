@@ -1,0 +1,19 @@
+//! # storm
+//!
+//! A Rust implementation of STORM (Chapin, Dellandrea & Chen: *Slot-based Task-aware
+//! Object-centric Representation for robotic Manipulation*) on candle.
+//!
+//! | paper | module |
+//! |---|---|
+//! | §III-A frozen DINOv2 features `F = B(I)`, CLIP text `z_emb`, dense CLIP `F_CLIP` | [`backbones`] |
+//! | shared layers (LayerNorm with gradients, attention, resampling) | [`nn`] |
+//! | image and dataset formats | [`data`] |
+//!
+//! Imports point one way: `util` ← `nn`, `data` ← `backbones` ← `cli` (see the README's
+//! architecture section; `tests/layering.rs` enforces it).
+
+pub mod backbones;
+pub mod cli;
+pub mod data;
+pub mod nn;
+pub mod util;

@@ -1,0 +1,103 @@
+//! Level 1: building blocks shared by the frozen backbones and the trained STORM module.
+//!
+//! candle 0.11 records **no gradient** through `candle_nn::LayerNorm`, `ops::softmax_last_dim` and
+//! `rms_norm` (huggingface/candle#2977, #3011, #3752). The helpers here take the fast fused kernel
+//! only when the input carries no autograd graph (a frozen backbone), and the differentiable
+//! composite otherwise, so one implementation serves inference speed and training correctness.
+
+pub mod attention;
+pub mod interp;
+pub mod norm;
+
+use candle_core::{Result, Tensor, D};
+
+/// Softmax over the last dimension: fused when no gradient is needed, differentiable otherwise.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if x.track_op() {
+        candle_nn::ops::softmax(x, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(x)
+    }
+}
+
+/// OpenAI CLIP's activation: `x · σ(1.702 x)`.
+pub fn quick_gelu(x: &Tensor) -> Result<Tensor> {
+    x * candle_nn::ops::sigmoid(&(x * 1.702)?)?
+}
+
+/// A linear layer `y = x Wᵀ + b` that accepts any leading dimensions.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    /// Load `weight` `(out, in)` and, when `bias`, `bias` `(out)` from `vb`.
+    pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: candle_nn::VarBuilder) -> Result<Self> {
+        let weight = vb.get((out_dim, in_dim), "weight")?;
+        let bias = if bias {
+            Some(vb.get(out_dim, "bias")?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let y = x.broadcast_matmul(&self.weight.t()?)?;
+        match &self.bias {
+            Some(b) => y.broadcast_add(b),
+            None => Ok(y),
+        }
+    }
+}
+
+/// The activations that Hugging Face configs name in `hidden_act`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Activation {
+    /// Exact (erf) GELU, torch's `nn.GELU()`.
+    #[serde(rename = "gelu")]
+    Gelu,
+    /// tanh-approximated GELU.
+    #[serde(alias = "gelu_new", alias = "gelu_fast", rename = "gelu_pytorch_tanh")]
+    GeluTanh,
+    #[serde(rename = "quick_gelu")]
+    QuickGelu,
+    #[serde(alias = "swish", rename = "silu")]
+    Silu,
+    #[serde(rename = "relu")]
+    Relu,
+}
+
+impl Activation {
+    pub fn forward(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::Gelu => x.gelu_erf(),
+            Activation::GeluTanh => x.gelu(),
+            Activation::QuickGelu => quick_gelu(x),
+            Activation::Silu => x.silu(),
+            Activation::Relu => x.relu(),
+        }
+    }
+}
+
+/// ViT patch embedding: a `p × p` convolution with stride `p`, written as a reshape and one matmul
+/// (exact, and faster than a generic convolution). `pixels` `(B, C, H, W)` with H, W multiples of
+/// `p`; `weight` `(D, C, p, p)`; returns `(B, N, D)` in row-major grid order.
+pub fn patch_embed(pixels: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let (b, c, h, w) = pixels.dims4()?;
+    let (d, _, p, _) = weight.dims4()?;
+    let (gh, gw) = (h / p, w / p);
+    let patches = pixels
+        .reshape((b, c, gh, p, gw, p))?
+        .permute((0, 2, 4, 1, 3, 5))?
+        .contiguous()?
+        .reshape((b, gh * gw, c * p * p))?;
+    let w2 = weight.reshape((d, c * p * p))?;
+    let y = patches.broadcast_matmul(&w2.t()?)?;
+    match bias {
+        Some(bias) => y.broadcast_add(bias),
+        None => Ok(y),
+    }
+}

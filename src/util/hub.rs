@@ -1,0 +1,107 @@
+//! Weight resolution: `--model` names a directory, a file, or a hub id `org/name`.
+//!
+//! A hub id is looked up in the local Hugging Face cache exactly as `huggingface_hub` lays it out:
+//! `<cache>/models--org--name/snapshots/<commit in refs/main>/`, where `<cache>` is `$HF_HUB_CACHE`,
+//! else `$HF_HOME/hub`, else `~/.cache/huggingface/hub`. We never download: our machines have no
+//! network, and a silent download is the wrong surprise for a training job. When nothing is found
+//! the error lists every path tried and the command that fetches the files.
+
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum ResolveError {
+    #[error(
+        "could not find model `{spec}`; tried:\n{}\nDownload it on a machine with network access, e.g. \
+         `huggingface-cli download {spec}` (or `hf download {spec}`), then copy the cache or pass the \
+         snapshot directory to --model",
+        .tried.iter().map(|p| format!("  {}", p.display())).collect::<Vec<_>>().join("\n")
+    )]
+    NotFound { spec: String, tried: Vec<PathBuf> },
+}
+
+/// The cache roots to search, most specific first.
+pub fn cache_roots() -> Vec<PathBuf> {
+    let mut roots = Vec::new();
+    if let Some(p) = std::env::var_os("HF_HUB_CACHE") {
+        roots.push(PathBuf::from(p));
+    }
+    if let Some(p) = std::env::var_os("HF_HOME") {
+        roots.push(PathBuf::from(p).join("hub"));
+    }
+    if let Some(home) = std::env::var_os("HOME") {
+        roots.push(PathBuf::from(home).join(".cache/huggingface/hub"));
+    }
+    roots.dedup();
+    roots
+}
+
+/// Resolve a model spec to an existing directory or file.
+pub fn resolve_model(spec: &str) -> Result<PathBuf, ResolveError> {
+    resolve_in(spec, &cache_roots())
+}
+
+/// [`resolve_model`] against explicit cache roots (what the tests use).
+pub fn resolve_in(spec: &str, roots: &[PathBuf]) -> Result<PathBuf, ResolveError> {
+    let direct = Path::new(spec);
+    let mut tried = vec![direct.to_path_buf()];
+    if direct.exists() {
+        return Ok(direct.to_path_buf());
+    }
+    // A hub id has exactly one slash and no path-like pieces.
+    let parts: Vec<&str> = spec.split('/').collect();
+    if parts.len() == 2 && parts.iter().all(|p| !p.is_empty() && *p != "." && *p != "..") {
+        let repo = format!("models--{}--{}", parts[0], parts[1]);
+        for root in roots {
+            let base = root.join(&repo);
+            let refs = base.join("refs/main");
+            match std::fs::read_to_string(&refs) {
+                Ok(commit) => {
+                    let snap = base.join("snapshots").join(commit.trim());
+                    if snap.is_dir() {
+                        return Ok(snap);
+                    }
+                    tried.push(snap);
+                }
+                Err(_) => {
+                    tried.push(refs);
+                    // A cache copied without refs/: accept a single snapshot.
+                    if let Ok(entries) = std::fs::read_dir(base.join("snapshots")) {
+                        let snaps: Vec<PathBuf> = entries
+                            .filter_map(|e| e.ok().map(|e| e.path()))
+                            .filter(|p| p.is_dir())
+                            .collect();
+                        if snaps.len() == 1 {
+                            return Ok(snaps[0].clone());
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Err(ResolveError::NotFound {
+        spec: spec.to_string(),
+        tried,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn finds_snapshot_through_refs_main_and_lists_paths_otherwise() {
+        let root = std::env::temp_dir().join(format!("storm-hub-{}", std::process::id()));
+        let snap = root.join("models--facebook--dinov2-small/snapshots/abc123");
+        std::fs::create_dir_all(&snap).unwrap();
+        std::fs::create_dir_all(root.join("models--facebook--dinov2-small/refs")).unwrap();
+        std::fs::write(root.join("models--facebook--dinov2-small/refs/main"), "abc123\n").unwrap();
+        let got = resolve_in("facebook/dinov2-small", std::slice::from_ref(&root)).unwrap();
+        assert_eq!(got, snap);
+
+        let err = resolve_in("facebook/dinov2-giant", std::slice::from_ref(&root)).unwrap_err();
+        let msg = err.to_string();
+        assert!(msg.contains("models--facebook--dinov2-giant/refs/main"), "{msg}");
+        assert!(msg.contains("huggingface-cli download facebook/dinov2-giant"), "{msg}");
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}

@@ -1,0 +1,8 @@
+//! Level 0: helpers every other layer may use (files, weight resolution, configs, devices).
+//! Nothing here knows about models or datasets.
+
+pub mod config;
+pub mod device;
+pub mod fs;
+pub mod hub;
+pub mod progress;
