@@ -16,4 +16,5 @@ pub mod backbones;
 pub mod cli;
 pub mod data;
 pub mod nn;
+pub mod slots;
 pub mod util;

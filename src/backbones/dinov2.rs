@@ -122,15 +122,25 @@ pub fn canonical_name(name: &str) -> String {
 
 #[derive(Debug, Clone)]
 enum Ffn {
-    Mlp { fc1: Linear, fc2: Linear, act: Activation },
-    SwiGlu { weights_in: Linear, weights_out: Linear },
+    Mlp {
+        fc1: Linear,
+        fc2: Linear,
+        act: Activation,
+    },
+    SwiGlu {
+        weights_in: Linear,
+        weights_out: Linear,
+    },
 }
 
 impl Ffn {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
             Ffn::Mlp { fc1, fc2, act } => fc2.forward(&act.forward(&fc1.forward(x)?)?),
-            Ffn::SwiGlu { weights_in, weights_out } => {
+            Ffn::SwiGlu {
+                weights_in,
+                weights_out,
+            } => {
                 let h = weights_in.forward(x)?;
                 let half = h.dim(candle_core::D::Minus1)? / 2;
                 let x1 = h.narrow(candle_core::D::Minus1, 0, half)?;
@@ -323,7 +333,10 @@ impl Dinov2 {
         let (b, _, h, w) = pixels.dims4()?;
         let grid = self.patch_grid(h, w)?;
         if let Some(&bad) = keep.iter().find(|&&k| k > self.layers.len()) {
-            candle_core::bail!("dinov2: block {bad} asked for, the model has {}", self.layers.len());
+            candle_core::bail!(
+                "dinov2: block {bad} asked for, the model has {}",
+                self.layers.len()
+            );
         }
         let pixels = pixels.to_dtype(self.patch_weight.dtype())?;
         let patches = patch_embed(&pixels, &self.patch_weight, Some(&self.patch_bias))?;
@@ -344,7 +357,10 @@ impl Dinov2 {
             x = layer.forward(&x)?;
             states[i + 1] = Some(x.clone());
         }
-        Ok(keep.iter().map(|&k| states[k].clone().expect("computed above")).collect())
+        Ok(keep
+            .iter()
+            .map(|&k| states[k].clone().expect("computed above"))
+            .collect())
     }
 
     /// The output of block `layer` (1-based), optionally through the final LayerNorm, split by role.

@@ -23,7 +23,11 @@ pub const CLIP_STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_11];
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Resize {
     /// Resize the short side to `short_side`, then centre-crop `crop_h × crop_w` (checkpoints).
-    ShortSideCrop { short_side: usize, crop_h: usize, crop_w: usize },
+    ShortSideCrop {
+        short_side: usize,
+        crop_h: usize,
+        crop_w: usize,
+    },
     /// Resize straight to `h × w`, no crop (robot frames, already framed by the camera).
     Exact { h: usize, w: usize },
 }
@@ -68,7 +72,11 @@ enum HfSize {
 impl Preprocess {
     pub fn dinov2_default() -> Self {
         Self {
-            resize: Resize::ShortSideCrop { short_side: 256, crop_h: 224, crop_w: 224 },
+            resize: Resize::ShortSideCrop {
+                short_side: 256,
+                crop_h: 224,
+                crop_w: 224,
+            },
             mean: IMAGENET_MEAN,
             std: IMAGENET_STD,
         }
@@ -76,23 +84,40 @@ impl Preprocess {
 
     pub fn clip_default() -> Self {
         Self {
-            resize: Resize::ShortSideCrop { short_side: 224, crop_h: 224, crop_w: 224 },
+            resize: Resize::ShortSideCrop {
+                short_side: 224,
+                crop_h: 224,
+                crop_w: 224,
+            },
             mean: CLIP_MEAN,
             std: CLIP_STD,
         }
     }
 
     /// Read `dir/preprocessor_config.json` if it exists, else return `fallback`.
-    pub fn from_checkpoint(dir: &Path, fallback: Self) -> std::result::Result<Self, crate::util::config::ConfigError> {
+    pub fn from_checkpoint(
+        dir: &Path,
+        fallback: Self,
+    ) -> std::result::Result<Self, crate::util::config::ConfigError> {
         let path = dir.join("preprocessor_config.json");
         if !path.is_file() {
             return Ok(fallback);
         }
         let hf: HfPreprocessor = crate::util::config::load_json(&path)?;
-        let bad = |m: &str| crate::util::config::ConfigError::Parse { path: path.clone(), message: m.into() };
+        let bad = |m: &str| crate::util::config::ConfigError::Parse {
+            path: path.clone(),
+            message: m.into(),
+        };
         let (crop_h, crop_w) = match (&hf.crop_size, hf.do_center_crop) {
             (Some(HfSize::Int(s)), true) => (*s, *s),
-            (Some(HfSize::Map { height: Some(h), width: Some(w), .. }), true) => (*h, *w),
+            (
+                Some(HfSize::Map {
+                    height: Some(h),
+                    width: Some(w),
+                    ..
+                }),
+                true,
+            ) => (*h, *w),
             (None, true) => match &fallback.resize {
                 Resize::ShortSideCrop { crop_h, crop_w, .. } => (*crop_h, *crop_w),
                 Resize::Exact { h, w } => (*h, *w),
@@ -101,20 +126,49 @@ impl Preprocess {
             (_, false) => (0, 0),
         };
         let resize = match (&hf.size, hf.do_resize) {
-            (Some(HfSize::Map { shortest_edge: Some(s), .. }), true) | (Some(HfSize::Int(s)), true) => {
+            (
+                Some(HfSize::Map {
+                    shortest_edge: Some(s),
+                    ..
+                }),
+                true,
+            )
+            | (Some(HfSize::Int(s)), true) => {
                 if hf.do_center_crop {
-                    Resize::ShortSideCrop { short_side: *s, crop_h, crop_w }
+                    Resize::ShortSideCrop {
+                        short_side: *s,
+                        crop_h,
+                        crop_w,
+                    }
                 } else {
-                    Resize::ShortSideCrop { short_side: *s, crop_h: 0, crop_w: 0 }
+                    Resize::ShortSideCrop {
+                        short_side: *s,
+                        crop_h: 0,
+                        crop_w: 0,
+                    }
                 }
             }
-            (Some(HfSize::Map { height: Some(h), width: Some(w), .. }), true) => Resize::Exact { h: *h, w: *w },
+            (
+                Some(HfSize::Map {
+                    height: Some(h),
+                    width: Some(w),
+                    ..
+                }),
+                true,
+            ) => Resize::Exact { h: *h, w: *w },
             (None, true) => fallback.resize.clone(),
             (Some(_), true) => return Err(bad("size needs shortest_edge or height and width")),
-            (_, false) => return Err(bad("do_resize = false is not supported: inputs must have one size per batch")),
+            (_, false) => {
+                return Err(bad(
+                    "do_resize = false is not supported: inputs must have one size per batch",
+                ))
+            }
         };
         let (mean, std) = if hf.do_normalize {
-            (hf.image_mean.unwrap_or(fallback.mean), hf.image_std.unwrap_or(fallback.std))
+            (
+                hf.image_mean.unwrap_or(fallback.mean),
+                hf.image_std.unwrap_or(fallback.std),
+            )
         } else {
             ([0.0; 3], [1.0; 3])
         };
@@ -125,7 +179,11 @@ impl Preprocess {
     pub fn output_size(&self, h: usize, w: usize) -> (usize, usize) {
         match self.resize {
             Resize::Exact { h, w } => (h, w),
-            Resize::ShortSideCrop { short_side, crop_h, crop_w } => {
+            Resize::ShortSideCrop {
+                short_side,
+                crop_h,
+                crop_w,
+            } => {
                 let (rh, rw) = short_side_size(h, w, short_side);
                 if crop_h == 0 {
                     (rh, rw)
@@ -147,7 +205,11 @@ impl Preprocess {
             .contiguous()?;
         let x = match self.resize {
             Resize::Exact { h: oh, w: ow } => interp::resize(&x, oh, ow, Filter::BicubicAntialias)?,
-            Resize::ShortSideCrop { short_side, crop_h, crop_w } => {
+            Resize::ShortSideCrop {
+                short_side,
+                crop_h,
+                crop_w,
+            } => {
                 let (rh, rw) = short_side_size(h, w, short_side);
                 let x = interp::resize(&x, rh, rw, Filter::BicubicAntialias)?;
                 if crop_h == 0 {
@@ -215,7 +277,10 @@ mod tests {
         let p = Preprocess::dinov2_default();
         assert_eq!(short_side_size(480, 640, 256), (256, 341));
         assert_eq!(p.output_size(480, 640), (224, 224));
-        let exact = Preprocess { resize: Resize::Exact { h: 64, w: 96 }, ..Preprocess::clip_default() };
+        let exact = Preprocess {
+            resize: Resize::Exact { h: 64, w: 96 },
+            ..Preprocess::clip_default()
+        };
         assert_eq!(exact.output_size(10, 10), (64, 96));
     }
 

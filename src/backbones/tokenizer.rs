@@ -21,20 +21,29 @@ pub struct ClipTokenizer {
 impl ClipTokenizer {
     /// Load `tokenizer.json` from a file or a directory (a checkpoint or a tokenizer folder).
     pub fn load(path: &Path) -> Result<Self, LoadError> {
-        let file = if path.is_dir() { path.join("tokenizer.json") } else { path.to_path_buf() };
+        let file = if path.is_dir() {
+            path.join("tokenizer.json")
+        } else {
+            path.to_path_buf()
+        };
         if !file.is_file() {
             return Err(LoadError::File {
                 path: file,
-                message: "missing tokenizer.json (pass --tokenizer DIR holding the CLIP tokenizer.json)".into(),
+                message:
+                    "missing tokenizer.json (pass --tokenizer DIR holding the CLIP tokenizer.json)"
+                        .into(),
             });
         }
-        let mut inner = tokenizers::Tokenizer::from_file(&file)
-            .map_err(|e| LoadError::File { path: file.clone(), message: format!("invalid tokenizer.json: {e}") })?;
+        let mut inner = tokenizers::Tokenizer::from_file(&file).map_err(|e| LoadError::File {
+            path: file.clone(),
+            message: format!("invalid tokenizer.json: {e}"),
+        })?;
         // We pad and truncate ourselves, so that EOS survives truncation.
         inner.with_padding(None);
-        inner
-            .with_truncation(None)
-            .map_err(|e| LoadError::File { path: file.clone(), message: e.to_string() })?;
+        inner.with_truncation(None).map_err(|e| LoadError::File {
+            path: file.clone(),
+            message: e.to_string(),
+        })?;
         let id = |tok: &str| {
             inner.token_to_id(tok).ok_or_else(|| LoadError::File {
                 path: file.clone(),
@@ -43,7 +52,14 @@ impl ClipTokenizer {
         };
         let bos_id = id("<|startoftext|>")?;
         let eos_id = id("<|endoftext|>")?;
-        Ok(Self { inner, bos_id, eos_id, pad_id: eos_id, context_length: CONTEXT_LENGTH, path: file })
+        Ok(Self {
+            inner,
+            bos_id,
+            eos_id,
+            pad_id: eos_id,
+            context_length: CONTEXT_LENGTH,
+            path: file,
+        })
     }
 
     /// Token ids of one text, exactly `context_length` long.

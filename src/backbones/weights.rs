@@ -49,7 +49,10 @@ impl Weights {
     pub fn from_path(path: &Path) -> Result<Self, LoadError> {
         if path.is_file() {
             let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
-            return Ok(Self { dir, files: vec![path.to_path_buf()] });
+            return Ok(Self {
+                dir,
+                files: vec![path.to_path_buf()],
+            });
         }
         let index = path.join("model.safetensors.index.json");
         if index.is_file() {
@@ -63,11 +66,17 @@ impl Weights {
             files.sort();
             files.dedup();
             let files = files.into_iter().map(|f| path.join(f)).collect();
-            return Ok(Self { dir: path.to_path_buf(), files });
+            return Ok(Self {
+                dir: path.to_path_buf(),
+                files,
+            });
         }
         let single = path.join("model.safetensors");
         if single.is_file() {
-            return Ok(Self { dir: path.to_path_buf(), files: vec![single] });
+            return Ok(Self {
+                dir: path.to_path_buf(),
+                files: vec![single],
+            });
         }
         Err(LoadError::File {
             path: path.to_path_buf(),
@@ -81,7 +90,10 @@ impl Weights {
     pub fn config<T: DeserializeOwned>(&self) -> Result<T, LoadError> {
         let path = self.dir.join("config.json");
         if !path.is_file() {
-            return Err(LoadError::File { path, message: "missing config.json".into() });
+            return Err(LoadError::File {
+                path,
+                message: "missing config.json".into(),
+            });
         }
         crate::util::config::load_json(&path).map_err(|e| LoadError::Other(e.to_string()))
     }
@@ -110,10 +122,16 @@ impl Weights {
             // Validate with the safetensors crate first: its messages say what is wrong with the
             // header, where candle's would only say "deserialize".
             if let Err(e) = safetensors::SafeTensors::deserialize(&bytes) {
-                return Err(LoadError::Safetensors { path: file.clone(), message: e.to_string() });
+                return Err(LoadError::Safetensors {
+                    path: file.clone(),
+                    message: e.to_string(),
+                });
             }
             let tensors = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
-                LoadError::Safetensors { path: file.clone(), message: e.to_string() }
+                LoadError::Safetensors {
+                    path: file.clone(),
+                    message: e.to_string(),
+                }
             })?;
             for (name, t) in tensors {
                 all.insert(rename(&name), t);

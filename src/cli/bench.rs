@@ -33,12 +33,18 @@ pub struct Args {
 /// Build a model with random N(0, 0.02) weights: a first pass over a `VarMap` discovers the
 /// tensor names and shapes, then the model is rebuilt over plain tensors, so that it runs the
 /// frozen (no-autograd) code path exactly as a loaded checkpoint does.
-fn random_weights<T>(device: &Device, build: impl Fn(VarBuilder) -> candle_core::Result<T>) -> Result<T> {
+fn random_weights<T>(
+    device: &Device,
+    build: impl Fn(VarBuilder) -> candle_core::Result<T>,
+) -> Result<T> {
     let vm = VarMap::new();
     build(VarBuilder::from_varmap(&vm, DType::F32, device))?;
     let mut map = HashMap::new();
     for (name, var) in vm.data().lock().expect("varmap lock").iter() {
-        map.insert(name.clone(), Tensor::randn(0f32, 0.02, var.shape(), device)?);
+        map.insert(
+            name.clone(),
+            Tensor::randn(0f32, 0.02, var.shape(), device)?,
+        );
     }
     Ok(build(VarBuilder::from_tensors(map, DType::F32, device))?)
 }
@@ -86,7 +92,11 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             }
             let per = t0.elapsed().as_secs_f64() / args.iters as f64;
             let ips = b as f64 / per;
-            println!("| {name} | {s}x{s} | {b} | {ips:.2} | {ms:.0} |", s = args.size, ms = per * 1e3);
+            println!(
+                "| {name} | {s}x{s} | {b} | {ips:.2} | {ms:.0} |",
+                s = args.size,
+                ms = per * 1e3
+            );
             eprintln!(
                 "{}",
                 serde_json::json!({"bench": "backbone", "model": name, "size": args.size, "batch": b,

@@ -36,7 +36,10 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     let n = ids.len();
     let flat: Vec<i64> = ids.iter().flatten().map(|&v| v as i64).collect();
     let mut out: HashMap<String, Tensor> = HashMap::new();
-    out.insert("input_ids".into(), Tensor::from_vec(flat, (n, tok.context_length), &Device::Cpu)?);
+    out.insert(
+        "input_ids".into(),
+        Tensor::from_vec(flat, (n, tok.context_length), &Device::Cpu)?,
+    );
     out.insert("text_last_hidden_state".into(), o.last_hidden_state);
     out.insert("text_pooled".into(), o.pooled);
     out.insert("text_embeds".into(), o.embeds);

@@ -61,7 +61,11 @@ pub enum PosInterpArg {
 }
 
 pub fn parse_size(s: &str) -> Result<(usize, usize)> {
-    let parse = |x: &str| x.trim().parse::<usize>().with_context(|| format!("bad size `{s}`: expected S or HxW"));
+    let parse = |x: &str| {
+        x.trim()
+            .parse::<usize>()
+            .with_context(|| format!("bad size `{s}`: expected S or HxW"))
+    };
     match s.split_once(['x', 'X']) {
         Some((h, w)) => Ok((parse(h)?, parse(w)?)),
         None => {
@@ -75,21 +79,35 @@ pub fn parse_size(s: &str) -> Result<(usize, usize)> {
 pub fn load_pixels(input: &Path, key: &str, pre: &Preprocess, device: &Device) -> Result<Tensor> {
     if input.extension().and_then(|e| e.to_str()) == Some("safetensors") {
         let bytes = std::fs::read(input).with_context(|| format!("reading {}", input.display()))?;
-        let map = candle_core::safetensors::load_buffer(&bytes, device)
-            .map_err(|e| anyhow::anyhow!("{} is not a valid safetensors file: {e}", input.display()))?;
+        let map = candle_core::safetensors::load_buffer(&bytes, device).map_err(|e| {
+            anyhow::anyhow!("{} is not a valid safetensors file: {e}", input.display())
+        })?;
         let Some(t) = map.get(key) else {
             let mut names: Vec<&String> = map.keys().collect();
             names.sort();
-            bail!("{}: no tensor `{key}` (it holds {names:?}); pass --key", input.display());
+            bail!(
+                "{}: no tensor `{key}` (it holds {names:?}); pass --key",
+                input.display()
+            );
         };
         if t.rank() != 4 || t.dim(1)? != 3 {
-            bail!("{}: tensor `{key}` has shape {:?}, expected N×3×H×W", input.display(), t.dims());
+            bail!(
+                "{}: tensor `{key}` has shape {:?}, expected N×3×H×W",
+                input.display(),
+                t.dims()
+            );
         }
         return Ok(t.to_dtype(DType::F32)?);
     }
     let files = crate::data::image::list_images(input)?;
-    let images = files.iter().map(|f| crate::data::image::load(f)).collect::<Result<Vec<_>, _>>()?;
-    let views: Vec<(&[u8], usize, usize)> = images.iter().map(|im| (im.data.as_slice(), im.height, im.width)).collect();
+    let images = files
+        .iter()
+        .map(|f| crate::data::image::load(f))
+        .collect::<Result<Vec<_>, _>>()?;
+    let views: Vec<(&[u8], usize, usize)> = images
+        .iter()
+        .map(|im| (im.data.as_slice(), im.height, im.width))
+        .collect();
     Ok(pre.apply_batch(&views, device)?)
 }
 
@@ -103,7 +121,11 @@ fn preprocess_for(args: &Args, weights: &Weights, fallback: Preprocess) -> Resul
 }
 
 /// Run `f` over batches of `pixels` and concatenate each output along the batch.
-fn batched(pixels: &Tensor, batch: usize, mut f: impl FnMut(&Tensor) -> Result<Vec<Tensor>>) -> Result<Vec<Tensor>> {
+fn batched(
+    pixels: &Tensor,
+    batch: usize,
+    mut f: impl FnMut(&Tensor) -> Result<Vec<Tensor>>,
+) -> Result<Vec<Tensor>> {
     let n = pixels.dim(0)?;
     let mut parts: Vec<Vec<Tensor>> = Vec::new();
     let mut start = 0;
@@ -143,7 +165,11 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
                 let states = model.hidden_states(px, &keep)?;
                 let mut v = vec![model.final_norm(&states[0])?, states[0].clone()];
                 for s in &states[1..] {
-                    v.push(if args.final_norm { model.final_norm(s)? } else { s.clone() });
+                    v.push(if args.final_norm {
+                        model.final_norm(s)?
+                    } else {
+                        s.clone()
+                    });
                 }
                 Ok(v)
             })?;
@@ -170,14 +196,19 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             let pre = preprocess_for(&args, &weights, Preprocess::clip_default())?;
             let pixels = load_pixels(&args.input, &args.key, &pre, device)?;
             let outs = batched(&pixels, args.batch, |px| {
-                Ok(model.dense_modes(px, &[DenseMode::Value, DenseMode::MaskClip])?.0)
+                Ok(model
+                    .dense_modes(px, &[DenseMode::Value, DenseMode::MaskClip])?
+                    .0)
             })?;
             out.insert("dense_value".into(), outs[0].clone());
             out.insert("dense_maskclip".into(), outs[1].clone());
         }
     }
     crate::util::fs::save_safetensors(&args.out, &out)?;
-    let mut names: Vec<_> = out.iter().map(|(k, v)| format!("{k} {:?}", v.dims())).collect();
+    let mut names: Vec<_> = out
+        .iter()
+        .map(|(k, v)| format!("{k} {:?}", v.dims()))
+        .collect();
     names.sort();
     println!("wrote {}: {}", args.out.display(), names.join(", "));
     Ok(())

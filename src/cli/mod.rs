@@ -8,7 +8,11 @@ mod features;
 use clap::{Parser, Subcommand};
 
 #[derive(Debug, Parser)]
-#[command(name = "storm", version, about = "STORM: task-aware object-centric slots on frozen foundation models")]
+#[command(
+    name = "storm",
+    version,
+    about = "STORM: task-aware object-centric slots on frozen foundation models"
+)]
 pub struct Cli {
     /// Compute device: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
     #[arg(long, global = true, default_value = "cpu")]

@@ -25,7 +25,11 @@ impl RgbImage {
         for px in data.chunks_exact_mut(3) {
             px.swap(0, 2);
         }
-        Self { width, height, data }
+        Self {
+            width,
+            height,
+            data,
+        }
     }
 }
 
@@ -46,17 +50,31 @@ pub fn load(path: &Path) -> Result<RgbImage, ImageError> {
 /// Save RGB as PNG (atomically).
 pub fn save_png(path: &Path, img: &RgbImage) -> Result<(), ImageError> {
     let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
-        .ok_or_else(|| ImageError::Decode { path: path.to_path_buf(), message: "buffer size".into() })?;
+        .ok_or_else(|| ImageError::Decode {
+            path: path.to_path_buf(),
+            message: "buffer size".into(),
+        })?;
     let mut bytes = Vec::new();
-    buf.write_to(&mut std::io::Cursor::new(&mut bytes), image::ImageFormat::Png)
-        .map_err(|e| ImageError::Decode { path: path.to_path_buf(), message: e.to_string() })?;
-    crate::util::fs::atomic_write(path, &bytes)
-        .map_err(|e| ImageError::Decode { path: path.to_path_buf(), message: e.to_string() })
+    buf.write_to(
+        &mut std::io::Cursor::new(&mut bytes),
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| ImageError::Decode {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    crate::util::fs::atomic_write(path, &bytes).map_err(|e| ImageError::Decode {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })
 }
 
 fn is_image(p: &Path) -> bool {
     matches!(
-        p.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase()).as_deref(),
+        p.extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .as_deref(),
         Some("png" | "jpg" | "jpeg")
     )
 }
@@ -76,7 +94,9 @@ pub fn list_images(path: &Path) -> Result<Vec<PathBuf>, ImageError> {
         .collect();
     files.sort();
     if files.is_empty() {
-        return Err(ImageError::EmptyFolder { path: path.to_path_buf() });
+        return Err(ImageError::EmptyFolder {
+            path: path.to_path_buf(),
+        });
     }
     Ok(files)
 }

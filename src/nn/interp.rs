@@ -54,7 +54,12 @@ pub fn bicubic_weights(n_in: usize, n_out: usize, scale: Scale) -> Vec<f32> {
         let src = (o as f64 + 0.5) * s - 0.5;
         let i0 = src.floor();
         let t = src - i0;
-        let taps = [cubic(t + 1.0, A), cubic(t, A), cubic(1.0 - t, A), cubic(2.0 - t, A)];
+        let taps = [
+            cubic(t + 1.0, A),
+            cubic(t, A),
+            cubic(1.0 - t, A),
+            cubic(2.0 - t, A),
+        ];
         for (j, w) in taps.iter().enumerate() {
             let idx = (i0 as i64 - 1 + j as i64).clamp(0, n_in as i64 - 1) as usize;
             m[o * n_in + idx] += w;

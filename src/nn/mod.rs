@@ -6,7 +6,10 @@
 //! composite otherwise, so one implementation serves inference speed and training correctness.
 
 pub mod attention;
+pub mod gru;
+pub mod init;
 pub mod interp;
+pub mod mlp;
 pub mod norm;
 
 use candle_core::{Result, Tensor, D};
@@ -33,11 +36,18 @@ pub struct Linear {
 }
 
 impl Linear {
-    /// Load `weight` `(out, in)` and, when `bias`, `bias` `(out)` from `vb`.
-    pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: candle_nn::VarBuilder) -> Result<Self> {
-        let weight = vb.get((out_dim, in_dim), "weight")?;
+    /// Load `weight` `(out, in)` and, when `bias`, `bias` `(out)` from `vb`. When `vb` creates
+    /// variables, the weight starts as torch's default and the bias at zero (DINOSAUR's
+    /// `build_mlp` zero-initialises every bias).
+    pub fn new(
+        in_dim: usize,
+        out_dim: usize,
+        bias: bool,
+        vb: candle_nn::VarBuilder,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", init::linear_weight(in_dim))?;
         let bias = if bias {
-            Some(vb.get(out_dim, "bias")?)
+            Some(vb.get_with_hints(out_dim, "bias", candle_nn::Init::Const(0.0))?)
         } else {
             None
         };

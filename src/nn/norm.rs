@@ -13,8 +13,8 @@ pub struct LayerNorm {
 impl LayerNorm {
     pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
         Ok(Self {
-            weight: vb.get(dim, "weight")?,
-            bias: vb.get(dim, "bias")?,
+            weight: vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?,
             eps,
         })
     }
@@ -42,10 +42,18 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (3, 5, 8), &dev).unwrap();
         let w = Tensor::randn(1f32, 0.1, 8, &dev).unwrap();
         let b = Tensor::randn(0f32, 0.1, 8, &dev).unwrap();
-        let ln = LayerNorm { weight: w.clone(), bias: b.clone(), eps: 1e-6 };
+        let ln = LayerNorm {
+            weight: w.clone(),
+            bias: b.clone(),
+            eps: 1e-6,
+        };
         let fast = ln.forward(&x).unwrap();
         let wv = Var::from_tensor(&w).unwrap();
-        let ln2 = LayerNorm { weight: wv.as_tensor().clone(), bias: b, eps: 1e-6 };
+        let ln2 = LayerNorm {
+            weight: wv.as_tensor().clone(),
+            bias: b,
+            eps: 1e-6,
+        };
         let slow = ln2.forward(&x).unwrap();
         let diff = (fast - &slow).unwrap().abs().unwrap().max_all().unwrap();
         assert!(diff.to_scalar::<f32>().unwrap() < 1e-5);

@@ -43,10 +43,7 @@ pub fn atomic_write_with(
 }
 
 /// Save named tensors as one safetensors file, atomically. Tensors are written in their own dtype.
-pub fn save_safetensors(
-    path: &Path,
-    tensors: &HashMap<String, Tensor>,
-) -> candle_core::Result<()> {
+pub fn save_safetensors(path: &Path, tensors: &HashMap<String, Tensor>) -> candle_core::Result<()> {
     // candle serialises to a Vec first, so the temporary file is written in one go.
     let data: Vec<(&str, &Tensor)> = tensors.iter().map(|(k, v)| (k.as_str(), v)).collect();
     let bytes = safetensors::tensor::serialize(data, None)

@@ -49,7 +49,11 @@ pub fn resolve_in(spec: &str, roots: &[PathBuf]) -> Result<PathBuf, ResolveError
     }
     // A hub id has exactly one slash and no path-like pieces.
     let parts: Vec<&str> = spec.split('/').collect();
-    if parts.len() == 2 && parts.iter().all(|p| !p.is_empty() && *p != "." && *p != "..") {
+    if parts.len() == 2
+        && parts
+            .iter()
+            .all(|p| !p.is_empty() && *p != "." && *p != "..")
+    {
         let repo = format!("models--{}--{}", parts[0], parts[1]);
         for root in roots {
             let base = root.join(&repo);
@@ -94,14 +98,24 @@ mod tests {
         let snap = root.join("models--facebook--dinov2-small/snapshots/abc123");
         std::fs::create_dir_all(&snap).unwrap();
         std::fs::create_dir_all(root.join("models--facebook--dinov2-small/refs")).unwrap();
-        std::fs::write(root.join("models--facebook--dinov2-small/refs/main"), "abc123\n").unwrap();
+        std::fs::write(
+            root.join("models--facebook--dinov2-small/refs/main"),
+            "abc123\n",
+        )
+        .unwrap();
         let got = resolve_in("facebook/dinov2-small", std::slice::from_ref(&root)).unwrap();
         assert_eq!(got, snap);
 
         let err = resolve_in("facebook/dinov2-giant", std::slice::from_ref(&root)).unwrap_err();
         let msg = err.to_string();
-        assert!(msg.contains("models--facebook--dinov2-giant/refs/main"), "{msg}");
-        assert!(msg.contains("huggingface-cli download facebook/dinov2-giant"), "{msg}");
+        assert!(
+            msg.contains("models--facebook--dinov2-giant/refs/main"),
+            "{msg}"
+        );
+        assert!(
+            msg.contains("huggingface-cli download facebook/dinov2-giant"),
+            "{msg}"
+        );
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

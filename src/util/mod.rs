@@ -6,3 +6,4 @@ pub mod device;
 pub mod fs;
 pub mod hub;
 pub mod progress;
+pub mod rng;

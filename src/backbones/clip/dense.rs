@@ -50,7 +50,11 @@ impl ClipDense {
     }
 
     /// Dense features for several modes at the cost of one pass through the shared trunk.
-    pub fn dense_modes(&self, pixels: &Tensor, modes: &[DenseMode]) -> Result<(Vec<Tensor>, (usize, usize))> {
+    pub fn dense_modes(
+        &self,
+        pixels: &Tensor,
+        modes: &[DenseMode],
+    ) -> Result<(Vec<Tensor>, (usize, usize))> {
         let v = &self.vision;
         let (mut x, grid) = v.embed(pixels)?;
         let Some((last, rest)) = v.layers.split_last() else {

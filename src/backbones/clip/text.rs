@@ -54,21 +54,40 @@ impl ClipText {
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             cfg: t.clone(),
-            token_embedding: tm.get((t.vocab_size, t.hidden_size), "embeddings.token_embedding.weight")?,
+            token_embedding: tm.get(
+                (t.vocab_size, t.hidden_size),
+                "embeddings.token_embedding.weight",
+            )?,
             position_embedding: tm.get(
                 (t.max_position_embeddings, t.hidden_size),
                 "embeddings.position_embedding.weight",
             )?,
             layers,
-            final_layer_norm: LayerNorm::new(t.hidden_size, t.layer_norm_eps, tm.pp("final_layer_norm"))?,
-            text_projection: Linear::new(t.hidden_size, cfg.projection_dim, false, vb.pp("text_projection"))?,
+            final_layer_norm: LayerNorm::new(
+                t.hidden_size,
+                t.layer_norm_eps,
+                tm.pp("final_layer_norm"),
+            )?,
+            text_projection: Linear::new(
+                t.hidden_size,
+                cfg.projection_dim,
+                false,
+                vb.pp("text_projection"),
+            )?,
         })
     }
 
-    pub fn load(weights: &Weights, dtype: DType, device: &Device) -> std::result::Result<Self, LoadError> {
+    pub fn load(
+        weights: &Weights,
+        dtype: DType,
+        device: &Device,
+    ) -> std::result::Result<Self, LoadError> {
         let cfg = ClipConfig::load(weights)?;
         let vb = var_builder(weights, dtype, device)?;
-        Self::new(&cfg, vb).map_err(|source| LoadError::Model { path: weights.display_path(), source })
+        Self::new(&cfg, vb).map_err(|source| LoadError::Model {
+            path: weights.display_path(),
+            source,
+        })
     }
 
     /// The pooling position of each row: the first EOT token (the argmax id for legacy configs
@@ -86,7 +105,9 @@ impl ClipText {
                     }
                     best
                 } else {
-                    row.iter().position(|&v| v == self.cfg.eos_token_id).unwrap_or(row.len() - 1)
+                    row.iter()
+                        .position(|&v| v == self.cfg.eos_token_id)
+                        .unwrap_or(row.len() - 1)
                 }
             })
             .collect()
@@ -105,13 +126,23 @@ impl ClipText {
                 self.cfg.max_position_embeddings
             );
         }
-        if let Some(bad) = ids.iter().flatten().find(|&&v| v as usize >= self.cfg.vocab_size) {
-            candle_core::bail!("clip text: token id {bad} outside the vocabulary of {}", self.cfg.vocab_size);
+        if let Some(bad) = ids
+            .iter()
+            .flatten()
+            .find(|&&v| v as usize >= self.cfg.vocab_size)
+        {
+            candle_core::bail!(
+                "clip text: token id {bad} outside the vocabulary of {}",
+                self.cfg.vocab_size
+            );
         }
         let dev = self.token_embedding.device();
         let flat: Vec<u32> = ids.iter().flatten().copied().collect();
         let idx = Tensor::from_vec(flat, n * t, dev)?;
-        let tok = self.token_embedding.index_select(&idx, 0)?.reshape((n, t, self.cfg.hidden_size))?;
+        let tok =
+            self.token_embedding
+                .index_select(&idx, 0)?
+                .reshape((n, t, self.cfg.hidden_size))?;
         let mut x = tok.broadcast_add(&self.position_embedding.narrow(0, 0, t)?)?;
         let mask = causal_mask(t, dev)?.to_dtype(x.dtype())?;
         for layer in &self.layers {
@@ -125,8 +156,14 @@ impl ClipText {
             .map(|(i, p)| (i * t + p) as u32)
             .collect();
         let pos = Tensor::from_vec(pos, n, dev)?;
-        let pooled = last_hidden_state.reshape((n * t, self.cfg.hidden_size))?.index_select(&pos, 0)?;
+        let pooled = last_hidden_state
+            .reshape((n * t, self.cfg.hidden_size))?
+            .index_select(&pos, 0)?;
         let embeds = self.text_projection.forward(&pooled)?;
-        Ok(TextOutput { last_hidden_state, pooled, embeds })
+        Ok(TextOutput {
+            last_hidden_state,
+            pooled,
+            embeds,
+        })
     }
 }

@@ -59,19 +59,38 @@ impl ClipVision {
                 (v.hidden_size, v.num_channels, v.patch_size, v.patch_size),
                 "embeddings.patch_embedding.weight",
             )?,
-            position_embedding: vm.get((1 + g * g, v.hidden_size), "embeddings.position_embedding.weight")?,
+            position_embedding: vm.get(
+                (1 + g * g, v.hidden_size),
+                "embeddings.position_embedding.weight",
+            )?,
             // Sic: the hub files spell it `pre_layrnorm`.
             pre_layrnorm: LayerNorm::new(v.hidden_size, v.layer_norm_eps, vm.pp("pre_layrnorm"))?,
             layers,
-            post_layernorm: LayerNorm::new(v.hidden_size, v.layer_norm_eps, vm.pp("post_layernorm"))?,
-            visual_projection: Linear::new(v.hidden_size, cfg.projection_dim, false, vb.pp("visual_projection"))?,
+            post_layernorm: LayerNorm::new(
+                v.hidden_size,
+                v.layer_norm_eps,
+                vm.pp("post_layernorm"),
+            )?,
+            visual_projection: Linear::new(
+                v.hidden_size,
+                cfg.projection_dim,
+                false,
+                vb.pp("visual_projection"),
+            )?,
         })
     }
 
-    pub fn load(weights: &Weights, dtype: DType, device: &Device) -> std::result::Result<Self, LoadError> {
+    pub fn load(
+        weights: &Weights,
+        dtype: DType,
+        device: &Device,
+    ) -> std::result::Result<Self, LoadError> {
         let cfg = ClipConfig::load(weights)?;
         let vb = var_builder(weights, dtype, device)?;
-        Self::new(&cfg, vb).map_err(|source| LoadError::Model { path: weights.display_path(), source })
+        Self::new(&cfg, vb).map_err(|source| LoadError::Model {
+            path: weights.display_path(),
+            source,
+        })
     }
 
     fn position_embeddings_for(&self, h: usize, w: usize, grid: (usize, usize)) -> Result<Tensor> {
@@ -114,9 +133,15 @@ impl ClipVision {
         for layer in &self.layers {
             x = layer.forward(&x, None)?;
         }
-        let cls = self.post_layernorm.forward(&x.narrow(1, 0, 1)?.squeeze(1)?)?;
+        let cls = self
+            .post_layernorm
+            .forward(&x.narrow(1, 0, 1)?.squeeze(1)?)?;
         let image_embeds = self.visual_projection.forward(&cls)?;
-        Ok(VisionOutput { last_hidden_state: x, image_embeds, grid })
+        Ok(VisionOutput {
+            last_hidden_state: x,
+            image_embeds,
+            grid,
+        })
     }
 }
 

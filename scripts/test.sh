@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# The project's test command (the README's second command, and what CI runs).
+# Sets up what the tests need, then runs every test. Dependencies are compiled at opt-level 3
+# even in this test build (Cargo.toml), so the model parity tests take seconds.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! command -v cargo >/dev/null 2>&1; then
+  echo "cargo not found: install Rust (https://rustup.rs) first" >&2
+  exit 1
+fi
+cargo test --locked "$@"

@@ -1,0 +1,64 @@
+//! DINOSAUR's MLP patch decoder (OCLF `ocl/decoding.py::PatchDecoder`): each slot is broadcast to
+//! all N patch positions, a learned position embedding `(1, 1, N, D)` (init `0.02 · N(0, 1)`) is
+//! added, and a shared MLP (default 3 × 2048 hidden, ReLU, zero biases) predicts per slot and patch
+//! the feature vector and one alpha logit. `alpha = softmax over slots` gives the decoder masks
+//! and `reconstruction[n] = Σ_k alpha[k, n] · feat[k, n]`.
+
+use candle_core::{Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+use crate::nn::mlp::Mlp;
+
+#[derive(Debug, Clone)]
+pub struct MlpDecoder {
+    pos_embed: Tensor,
+    mlp: Mlp,
+    feature_dim: usize,
+}
+
+impl MlpDecoder {
+    pub fn new(
+        slot_dim: usize,
+        hidden: &[usize],
+        feature_dim: usize,
+        num_patches: usize,
+        ln_eps: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let mut dims = vec![slot_dim];
+        dims.extend_from_slice(hidden);
+        dims.push(feature_dim + 1);
+        Ok(Self {
+            pos_embed: vb.get_with_hints(
+                (1, 1, num_patches, slot_dim),
+                "pos_embed",
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            )?,
+            mlp: Mlp::new(&dims, false, false, ln_eps, vb.pp("mlp"))?,
+            feature_dim,
+        })
+    }
+
+    /// `slots` `(B, K, D)` → (reconstruction `(B, N, F)`, masks `(B, K, N)`).
+    pub fn forward(&self, slots: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, k, d) = slots.dims3()?;
+        let n = self.pos_embed.dim(2)?;
+        let x = slots.unsqueeze(2)?.broadcast_add(&self.pos_embed)?; // (B, K, N, D)
+        let out = self.mlp.forward(&x.reshape((b * k * n, d))?)?.reshape((
+            b,
+            k,
+            n,
+            self.feature_dim + 1,
+        ))?;
+        let feats = out.narrow(D::Minus1, 0, self.feature_dim)?;
+        let logits = out
+            .narrow(D::Minus1, self.feature_dim, 1)?
+            .squeeze(D::Minus1)?; // (B, K, N)
+        let alpha = candle_nn::ops::softmax(&logits, 1)?;
+        let recon = feats.broadcast_mul(&alpha.unsqueeze(D::Minus1)?)?.sum(1)?; // (B, N, F)
+        Ok((recon, alpha))
+    }
+}

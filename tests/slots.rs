@@ -1,0 +1,150 @@
+//! The STORM module: every trainable variable receives a gradient from the full objective,
+//! masks are distributions over slots, and initialisation is a function of the seed.
+
+use candle_core::{DType, Device, Tensor, D};
+use candle_nn::VarMap;
+use storm::nn::init::trainable;
+use storm::slots::{ConditioningKind, LossConfig, SlotInit, SlotsConfig, StormModule};
+use storm::util::rng::Rng;
+
+fn tiny(kind: ConditioningKind) -> SlotsConfig {
+    SlotsConfig {
+        num_slots: 4,
+        slot_dim: 16,
+        feature_dim: 12,
+        num_patches: 9,
+        text_dim: 8,
+        input_hidden: None,
+        iterations: 3,
+        eps: 1e-8,
+        decoder_hidden: vec![32, 32],
+        mlp_factor: 4,
+        ln_eps: 1e-5,
+        conditioning: kind,
+    }
+}
+
+fn batch(cfg: &SlotsConfig, dev: &Device) -> (Tensor, Tensor, SlotInit) {
+    let mut r = Rng::new(3);
+    let b = 2;
+    let feats = Tensor::from_vec(
+        r.normal_vec(b * cfg.num_patches * cfg.feature_dim, 0.0, 1.0),
+        (b, cfg.num_patches, cfg.feature_dim),
+        dev,
+    )
+    .unwrap();
+    let clip = Tensor::from_vec(
+        r.normal_vec(b * cfg.num_patches * cfg.text_dim, 0.0, 1.0),
+        (b, cfg.num_patches, cfg.text_dim),
+        dev,
+    )
+    .unwrap();
+    let text = Tensor::from_vec(
+        r.normal_vec(b * cfg.num_slots * cfg.text_dim, 0.0, 1.0),
+        (b, cfg.num_slots, cfg.text_dim),
+        dev,
+    )
+    .unwrap();
+    let mask = Tensor::new(&[[1f32, 1., 0., 0.], [1., 0., 0., 0.]], dev).unwrap();
+    (feats, clip, SlotInit { text, mask })
+}
+
+#[test]
+fn every_trainable_variable_receives_a_gradient() {
+    let dev = Device::Cpu;
+    for kind in [ConditioningKind::Nouns, ConditioningKind::SharedGaussian] {
+        let cfg = tiny(kind);
+        let vm = VarMap::new();
+        let model = StormModule::new(&cfg, trainable(&vm, Rng::new(0), &dev)).unwrap();
+        let (feats, clip, init) = batch(&cfg, &dev);
+        let out = model.forward(&feats, &init, &mut Rng::new(1)).unwrap();
+        let l = model
+            .losses(&out, &feats, &clip, &init, &LossConfig::default())
+            .unwrap();
+        let grads = l.total.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        assert!(data.len() > 20, "{} variables", data.len());
+        let mut missing = Vec::new();
+        for (name, var) in data.iter() {
+            match grads.get(var.as_tensor()) {
+                Some(g) => {
+                    let n = g
+                        .sqr()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap();
+                    if !(n > 0.0 && n.is_finite()) {
+                        missing.push(format!("{name} (|g|² = {n})"));
+                    }
+                }
+                None => missing.push(name.clone()),
+            }
+        }
+        assert!(missing.is_empty(), "{kind:?}: no gradient for {missing:?}");
+    }
+}
+
+#[test]
+fn masks_sum_to_one_over_slots_and_shapes_hold() {
+    let dev = Device::Cpu;
+    let cfg = tiny(ConditioningKind::Nouns);
+    let vm = VarMap::new();
+    let model = StormModule::new(&cfg, trainable(&vm, Rng::new(0), &dev)).unwrap();
+    let (feats, _, init) = batch(&cfg, &dev);
+    let out = model.forward(&feats, &init, &mut Rng::new(1)).unwrap();
+    assert_eq!(out.slots.dims(), &[2, 4, 16]);
+    assert_eq!(out.reconstruction.dims(), &[2, 9, 12]);
+    for m in [&out.attn_masks, &out.decoder_masks] {
+        assert_eq!(m.dims(), &[2, 4, 9]);
+        let s = m.sum(1).unwrap();
+        let err = (s - 1.0)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(err < 1e-5, "masks sum off by {err}");
+        let minv = m.min_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(minv >= 0.0);
+    }
+    // Wrong feature width is a clear error.
+    let bad = Tensor::zeros((2, 9, 5), DType::F32, &dev).unwrap();
+    let err = model
+        .forward(&bad, &init, &mut Rng::new(1))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("slots.feature_dim"), "{err}");
+}
+
+#[test]
+fn initial_weights_are_a_function_of_the_seed() {
+    let dev = Device::Cpu;
+    let cfg = tiny(ConditioningKind::Nouns);
+    let build = |seed| {
+        let vm = VarMap::new();
+        StormModule::new(&cfg, trainable(&vm, Rng::new(seed), &dev)).unwrap();
+        let d = vm.data().lock().unwrap();
+        d["decoder.mlp.layers.0.weight"].as_tensor().clone()
+    };
+    let a = build(5);
+    let b = build(5);
+    let c = build(6);
+    let diff = |x: &Tensor, y: &Tensor| {
+        (x - y)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .sum(D::Minus1)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    assert_eq!(diff(&a, &b), 0.0);
+    assert!(diff(&a, &c) > 0.0);
+}
