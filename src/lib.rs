@@ -13,8 +13,10 @@
 //! architecture section; `tests/layering.rs` enforces it).
 
 pub mod backbones;
+pub mod checkpoint;
 pub mod cli;
 pub mod data;
 pub mod nn;
 pub mod slots;
+pub mod train;
 pub mod util;

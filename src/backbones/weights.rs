@@ -98,6 +98,21 @@ impl Weights {
         crate::util::config::load_json(&path).map_err(|e| LoadError::Other(e.to_string()))
     }
 
+    /// A fingerprint of the checkpoint's content (config.json and every weight file, hashed in
+    /// full), so that caches keyed by it are rebuilt when the weights change, wherever they live.
+    pub fn fingerprint(&self) -> Result<String, LoadError> {
+        let mut h = crate::util::hash::FNV_OFFSET;
+        let config = self.dir.join("config.json");
+        for f in std::iter::once(&config).chain(self.files.iter()) {
+            let bytes = std::fs::read(f).map_err(|e| LoadError::File {
+                path: f.clone(),
+                message: e.to_string(),
+            })?;
+            h = crate::util::hash::fnv1a(&bytes, h);
+        }
+        Ok(format!("{h:016x}"))
+    }
+
     /// A path to name in errors: the single file, or the directory of a sharded checkpoint.
     pub fn display_path(&self) -> PathBuf {
         match self.files.as_slice() {

@@ -27,7 +27,7 @@ pub enum SemNegatives {
     Batch,
 }
 
-#[derive(Debug, Clone, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LossConfig {
     /// Weight of `l_sem` (paper: 0.1).

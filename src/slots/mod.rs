@@ -24,9 +24,11 @@ use crate::nn::mlp::Mlp;
 use crate::util::rng::Rng;
 
 /// Sizes and choices of the STORM module. Defaults are the paper's (K = 7, slot dim 256,
-/// DINOv2-B/14 at 224 → 256 patches of 768, CLIP ViT-B/16 text embeddings of 512).
+/// 3 iterations, decoder 3 × 2048). The three widths set by the backbones (`feature_dim`,
+/// `num_patches`, `text_dim`; 768, 256 and 512 for DINOv2-B/14 at 224 and CLIP ViT-B/16) default
+/// to 0, meaning "take them from the backbones" when a run resolves its config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct SlotsConfig {
     /// K.
     pub num_slots: usize,
@@ -39,7 +41,6 @@ pub struct SlotsConfig {
     /// E: width of the CLIP text embeddings (and of the dense CLIP features).
     pub text_dim: usize,
     /// Hidden width of the input MLP (DINOSAUR: F; CTRL-O: 2F). `None` = F.
-    #[serde(default)]
     pub input_hidden: Option<usize>,
     /// Slot-attention iterations.
     pub iterations: usize,
@@ -59,9 +60,9 @@ impl Default for SlotsConfig {
         Self {
             num_slots: 7,
             slot_dim: 256,
-            feature_dim: 768,
-            num_patches: 256,
-            text_dim: 512,
+            feature_dim: 0,
+            num_patches: 0,
+            text_dim: 0,
             input_hidden: None,
             iterations: 3,
             eps: 1e-8,
@@ -86,7 +87,7 @@ impl SlotsConfig {
         ];
         for (name, v) in positive {
             if v == 0 {
-                return Err(format!("slots.{name} must be positive, got 0"));
+                return Err(format!("slots.{name} must be positive, got 0 (the widths from the backbones are filled when a run resolves its config)"));
             }
         }
         if self.num_slots < 2 {

@@ -4,6 +4,8 @@
 pub mod config;
 pub mod device;
 pub mod fs;
+pub mod hash;
 pub mod hub;
+pub mod log;
 pub mod progress;
 pub mod rng;

@@ -1,0 +1,689 @@
+//! Stage 1 (paper §III-A, §IV-A "Pre-training details"): visual–semantic slot pretraining of the
+//! STORM module on frozen DINOv2 features, with slots initialised from CLIP-text embeddings of
+//! the image's nouns and the loss `l_rec + 0.1 (l_sem + l_pen)`.
+//!
+//! The run is a sequence of small functions: [`prepare`] resolves the backbones, fills the
+//! feature caches and builds the module; [`train`] loops over [`step`], logging every term,
+//! validating and checkpointing as configured; everything needed to resume (weights, AdamW
+//! moments, step, data cursor, RNG state, resolved config) is in each checkpoint, so a resumed run
+//! reproduces the uninterrupted loss curve.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use crate::backbones::clip::{ClipDense, ClipText, DenseMode};
+use crate::backbones::dinov2::{Dinov2, PosInterp};
+use crate::backbones::preprocess::{
+    Preprocess, Resize, CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD,
+};
+use crate::backbones::tokenizer::ClipTokenizer;
+use crate::backbones::{Backbone, Weights};
+use crate::checkpoint::{load_varmap, varmap_tensors, RunDir};
+use crate::data::feature_cache::FeatureCache;
+use crate::data::image::RgbImage;
+use crate::nn::init::trainable;
+use crate::slots::{LossConfig, SlotInit, SlotsConfig, StormModule};
+use crate::train::clip_grad::clip_grad_norm;
+use crate::train::optim::{AdamW, AdamWConfig};
+use crate::train::schedule::{warmup_cosine, ScheduleConfig};
+use crate::util::log::MetricsLog;
+use crate::util::rng::Rng;
+
+type Error = Box<dyn std::error::Error + Send + Sync>;
+pub type Result<T> = std::result::Result<T, Error>;
+
+fn err(msg: impl Into<String>) -> Error {
+    msg.into().into()
+}
+
+/// Which reader turns `--data DIR` into scenes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DatasetFormat {
+    #[default]
+    Coco,
+    Vgcoco,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    #[serde(default)]
+    pub format: DatasetFormat,
+    /// COCO annotation file, relative to the data folder (default: the reader's own search).
+    #[serde(default)]
+    pub ann: Option<PathBuf>,
+    /// Images held out (the last ones in id order) for validation.
+    #[serde(default)]
+    pub val_images: usize,
+    /// Use at most this many training images.
+    #[serde(default)]
+    pub max_images: Option<usize>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelsConfig {
+    /// DINOv2 checkpoint (directory, file or hub id).
+    pub dinov2: String,
+    /// CLIP checkpoint (text tower and dense patch features).
+    pub clip: String,
+    /// tokenizer.json or its folder (default: the CLIP checkpoint folder).
+    #[serde(default)]
+    pub tokenizer: Option<String>,
+    /// DINOv2 input size in pixels (square; paper: 224).
+    pub image_size: usize,
+    #[serde(default)]
+    pub dense: DenseMode,
+    #[serde(default)]
+    pub pos_interp: PosInterp,
+    /// Images per backbone forward pass while filling the cache.
+    #[serde(default = "default_feature_batch")]
+    pub feature_batch: usize,
+}
+
+fn default_feature_batch() -> usize {
+    16
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    pub batch_size: usize,
+    pub steps: u64,
+    /// Gradient-norm clip (paper setup: 1.0).
+    pub clip_grad: f64,
+    pub schedule: ScheduleConfig,
+    #[serde(default)]
+    pub adamw: AdamWConfig,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub seed: u64,
+    pub checkpoint_every: u64,
+    /// 0 = validate only at the end.
+    #[serde(default)]
+    pub validate_every: u64,
+    /// Feature cache folder (default: `<data>/.storm-cache`).
+    #[serde(default)]
+    pub cache_dir: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainConfig {
+    pub data: DataConfig,
+    pub models: ModelsConfig,
+    pub slots: SlotsConfig,
+    #[serde(default)]
+    pub loss: LossConfig,
+    pub optim: OptimConfig,
+    pub run: RunConfig,
+}
+
+impl PretrainConfig {
+    pub fn validate(&self) -> Result<()> {
+        self.slots.validate().map_err(err)?;
+        if self.optim.batch_size == 0 {
+            return Err(err("optim.batch_size must be positive"));
+        }
+        if self.run.checkpoint_every == 0 {
+            return Err(err("run.checkpoint_every must be positive"));
+        }
+        if !(self.loss.tau > 0.0) {
+            return Err(err(format!(
+                "loss.tau must be positive, got {}",
+                self.loss.tau
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// One training or validation image as stage 1 consumes it.
+#[derive(Debug, Clone)]
+pub struct Scene {
+    pub id: String,
+    pub image: RgbImage,
+    /// Instance names in annotation order (duplicates kept: two cups are two nouns).
+    pub nouns: Vec<String>,
+}
+
+/// What `storm pretrain` was asked to do beyond the config.
+#[derive(Debug, Clone, Default)]
+pub struct PretrainOptions {
+    /// Continue from the run's last checkpoint.
+    pub resume: bool,
+    /// Stop after this step, as an interruption would, keeping the schedule of `optim.steps`.
+    pub stop_at: Option<u64>,
+    /// Hide the progress bar.
+    pub quiet: bool,
+}
+
+/// Resumable position in the data and the stochastic parts of training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    pub step: u64,
+    pub epoch: u64,
+    pub pos: usize,
+    pub noise_rng: Rng,
+}
+
+/// Module identity written next to the exported weights, so stage 2 and `storm discover` load
+/// the module with the backbones and preprocessing it was trained on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModuleInfo {
+    pub slots: SlotsConfig,
+    pub models: ModelsConfig,
+    pub step: u64,
+}
+
+/// The frozen side of a run: backbones, tokenizer and the caches they fill.
+pub struct Frozen {
+    pub dinov2: Dinov2,
+    pub clip_dense: ClipDense,
+    pub clip_text: ClipText,
+    pub tokenizer: ClipTokenizer,
+    pub grid: (usize, usize),
+    pub clip_size: usize,
+    pub feature_cache: FeatureCache,
+    pub text_cache: FeatureCache,
+}
+
+/// Preprocessing of the DINOv2 input (DINOSAUR's: short side to the size, centre crop) and of
+/// the CLIP input on the same crop at `grid × clip patch` pixels, so both grids coincide.
+pub fn preprocessors(image_size: usize, clip_size: usize) -> (Preprocess, Preprocess) {
+    let dino = Preprocess {
+        resize: Resize::ShortSideCrop {
+            short_side: image_size,
+            crop_h: image_size,
+            crop_w: image_size,
+        },
+        mean: IMAGENET_MEAN,
+        std: IMAGENET_STD,
+    };
+    let clip = Preprocess {
+        resize: Resize::ShortSideCrop {
+            short_side: clip_size,
+            crop_h: clip_size,
+            crop_w: clip_size,
+        },
+        mean: CLIP_MEAN,
+        std: CLIP_STD,
+    };
+    (dino, clip)
+}
+
+/// Resolve and load the frozen models, open the caches, and fill them for `scenes`.
+pub fn prepare_frozen(
+    cfg: &PretrainConfig,
+    scenes: &[&Scene],
+    cache_root: &Path,
+    device: &Device,
+    quiet: bool,
+) -> Result<Frozen> {
+    let m = &cfg.models;
+    let dw = Weights::resolve(&m.dinov2)?;
+    let cw = Weights::resolve(&m.clip)?;
+    let dinov2 = Dinov2::load(&dw, m.pos_interp, DType::F32, device)?;
+    let clip_dense = ClipDense::load(&cw, m.dense, DType::F32, device)?;
+    let clip_text = ClipText::load(&cw, DType::F32, device)?;
+    let tok_path = m
+        .tokenizer
+        .as_ref()
+        .map(PathBuf::from)
+        .unwrap_or_else(|| cw.dir.clone());
+    let tokenizer = ClipTokenizer::load(&tok_path)?;
+    let grid = dinov2.patch_grid(m.image_size, m.image_size)?;
+    let clip_size = grid.0 * clip_dense.vision.cfg.patch_size;
+    let key = serde_json::json!({
+        "kind": "stage1-features",
+        "dinov2": dw.fingerprint()?, "clip": cw.fingerprint()?,
+        "image_size": m.image_size, "clip_size": clip_size, "dense": m.dense, "pos_interp": m.pos_interp,
+        "dinov2_layer": "last-block-no-final-norm",
+    });
+    let mut feature_cache = FeatureCache::open(cache_root, &key)?;
+    let text_key = serde_json::json!({"kind": "clip-text", "clip": cw.fingerprint()?, "tokenizer": tok_path.display().to_string()});
+    let mut text_cache = FeatureCache::open(cache_root, &text_key)?;
+
+    let (pre_dino, pre_clip) = preprocessors(m.image_size, clip_size);
+    let by_id: HashMap<&str, &Scene> = scenes.iter().map(|s| (s.id.as_str(), *s)).collect();
+    let ids: Vec<String> = scenes.iter().map(|s| s.id.clone()).collect();
+    let todo = feature_cache.missing(&ids).len();
+    let bar = crate::util::progress::bar(todo as u64, "caching frozen features");
+    if quiet || todo == 0 {
+        bar.finish_and_clear();
+    }
+    feature_cache.fill(
+        &ids,
+        m.feature_batch,
+        |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
+            let images: Vec<(&[u8], usize, usize)> = chunk
+                .iter()
+                .map(|id| {
+                    let im = &by_id[id.as_str()].image;
+                    (im.data.as_slice(), im.height, im.width)
+                })
+                .collect();
+            let dino = dinov2.patch_features(&pre_dino.apply_batch(&images, device)?)?;
+            let clip = clip_dense.patch_features(&pre_clip.apply_batch(&images, device)?)?;
+            (0..chunk.len())
+                .map(|i| {
+                    Ok(HashMap::from([
+                        ("dinov2".to_string(), dino.get(i)?),
+                        ("clip".to_string(), clip.get(i)?),
+                    ]))
+                })
+                .collect()
+        },
+        |n| bar.inc(n as u64),
+    )?;
+    bar.finish_and_clear();
+
+    let mut nouns: Vec<String> = scenes
+        .iter()
+        .flat_map(|s| s.nouns.iter().cloned())
+        .collect();
+    nouns.sort();
+    nouns.dedup();
+    text_cache.fill(
+        &nouns,
+        64,
+        |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
+            let texts: Vec<&str> = chunk.iter().map(String::as_str).collect();
+            let out = clip_text.forward(&tokenizer.encode_batch(&texts)?)?;
+            (0..chunk.len())
+                .map(|i| Ok(HashMap::from([("embeds".to_string(), out.embeds.get(i)?)])))
+                .collect()
+        },
+        |_| {},
+    )?;
+    Ok(Frozen {
+        dinov2,
+        clip_dense,
+        clip_text,
+        tokenizer,
+        grid,
+        clip_size,
+        feature_cache,
+        text_cache,
+    })
+}
+
+/// Fill the derived widths of the slots config from the backbones.
+pub fn resolve_slots(cfg: &mut PretrainConfig, frozen: &Frozen) -> Result<()> {
+    let f = frozen.dinov2.cfg.hidden_size;
+    let n = frozen.grid.0 * frozen.grid.1;
+    let e = frozen.clip_dense.vision.projection_dim;
+    for (name, slot, want) in [
+        ("feature_dim", &mut cfg.slots.feature_dim, f),
+        ("num_patches", &mut cfg.slots.num_patches, n),
+        ("text_dim", &mut cfg.slots.text_dim, e),
+    ] {
+        if *slot == 0 {
+            *slot = want;
+        } else if *slot != want {
+            return Err(err(format!(
+                "slots.{name} = {slot} but the backbones give {want}: remove it from the config"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// CTRL-O's choice of which nouns condition slots: all of them, in order, when there are at most
+/// K; otherwise K sampled without replacement. The rest of the slots are free.
+pub fn select_nouns<'a>(nouns: &'a [String], k: usize, rng: &mut Rng) -> Vec<&'a str> {
+    if nouns.len() <= k {
+        nouns.iter().map(String::as_str).collect()
+    } else {
+        rng.sample_indices(nouns.len(), k)
+            .into_iter()
+            .map(|i| nouns[i].as_str())
+            .collect()
+    }
+}
+
+/// A batch of cached inputs.
+pub struct Batch {
+    pub ids: Vec<String>,
+    pub features: Tensor,
+    pub dense_clip: Tensor,
+    pub init: SlotInit,
+}
+
+/// Assemble the batch of `scenes[idx]`; noun sampling is seeded by (`seed`, `step`), so a
+/// resumed run draws the same nouns.
+pub fn make_batch(
+    frozen: &Frozen,
+    scenes: &[&Scene],
+    idx: &[usize],
+    k: usize,
+    seed: u64,
+    step: u64,
+    device: &Device,
+) -> Result<Batch> {
+    let e = frozen.clip_dense.vision.projection_dim;
+    let mut feats = Vec::with_capacity(idx.len());
+    let mut clips = Vec::with_capacity(idx.len());
+    let mut texts = Vec::with_capacity(idx.len());
+    let mut mask = Vec::with_capacity(idx.len() * k);
+    let mut rng = Rng::stream(seed ^ step.wrapping_mul(0x9E37_79B9), "nouns");
+    for &i in idx {
+        let s = scenes[i];
+        feats.push(frozen.feature_cache.get(&s.id, "dinov2", device)?);
+        clips.push(frozen.feature_cache.get(&s.id, "clip", device)?);
+        let chosen = select_nouns(&s.nouns, k, &mut rng);
+        let mut rows = Vec::with_capacity(k);
+        for noun in &chosen {
+            rows.push(frozen.text_cache.get(noun, "embeds", device)?);
+        }
+        for _ in chosen.len()..k {
+            rows.push(Tensor::zeros(e, DType::F32, device)?);
+        }
+        texts.push(Tensor::stack(&rows, 0)?);
+        mask.extend((0..k).map(|j| if j < chosen.len() { 1f32 } else { 0f32 }));
+    }
+    Ok(Batch {
+        ids: idx.iter().map(|&i| scenes[i].id.clone()).collect(),
+        features: Tensor::stack(&feats, 0)?,
+        dense_clip: Tensor::stack(&clips, 0)?,
+        init: SlotInit {
+            text: Tensor::stack(&texts, 0)?,
+            mask: Tensor::from_vec(mask, (idx.len(), k), device)?,
+        },
+    })
+}
+
+/// The permutation of epoch `epoch`: a function of the seed alone, so the cursor is two numbers.
+fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..n).collect();
+    Rng::stream(seed ^ epoch.wrapping_mul(0xD1B5_4A32_D192_ED03), "data").shuffle(&mut order);
+    order
+}
+
+/// The next batch's indices; full batches only (a short tail starts the next epoch).
+fn next_indices(state: &mut TrainState, n: usize, batch: usize, seed: u64) -> Vec<usize> {
+    let b = batch.min(n);
+    if state.pos + b > n {
+        state.epoch += 1;
+        state.pos = 0;
+    }
+    let order = epoch_order(n, seed, state.epoch);
+    let idx = order[state.pos..state.pos + b].to_vec();
+    state.pos += b;
+    idx
+}
+
+/// Loss values of one step, for logs.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct StepStats {
+    pub total: f64,
+    pub l_rec: f64,
+    pub l_sem: f64,
+    pub l_pen: f64,
+    pub usage_entropy: f64,
+    pub grad_norm: f64,
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+}
+
+/// One optimisation step.
+pub fn step(
+    module: &StormModule,
+    opt: &mut AdamW,
+    batch: &Batch,
+    cfg: &PretrainConfig,
+    lr: f64,
+    noise: &mut Rng,
+) -> Result<StepStats> {
+    let out = module.forward(&batch.features, &batch.init, noise)?;
+    let l = module.losses(
+        &out,
+        &batch.features,
+        &batch.dense_clip,
+        &batch.init,
+        &cfg.loss,
+    )?;
+    let mut grads = l.total.backward()?;
+    let grad_norm = clip_grad_norm(&mut grads, opt.vars(), cfg.optim.clip_grad)?;
+    opt.apply(&grads, lr)?;
+    Ok(StepStats {
+        total: scalar(&l.total)?,
+        l_rec: scalar(&l.l_rec)?,
+        l_sem: scalar(&l.l_sem)?,
+        l_pen: scalar(&l.l_pen)?,
+        usage_entropy: scalar(&crate::slots::losses::usage_entropy(&out.attn_masks)?.mean_all()?)?,
+        grad_norm,
+    })
+}
+
+/// Losses of the module on held-out scenes (no update), averaged over full batches.
+pub fn validate_losses(
+    module: &StormModule,
+    frozen: &Frozen,
+    val: &[&Scene],
+    cfg: &PretrainConfig,
+    device: &Device,
+) -> Result<Option<StepStats>> {
+    if val.is_empty() {
+        return Ok(None);
+    }
+    let k = cfg.slots.num_slots;
+    let mut sums = [0f64; 5];
+    let mut n = 0usize;
+    let mut noise = Rng::stream(cfg.run.seed, "validation-noise");
+    for chunk in (0..val.len())
+        .collect::<Vec<_>>()
+        .chunks(cfg.optim.batch_size)
+    {
+        let b = make_batch(frozen, val, chunk, k, cfg.run.seed, u64::MAX, device)?;
+        let out = module.forward(&b.features, &b.init, &mut noise)?;
+        let l = module.losses(&out, &b.features, &b.dense_clip, &b.init, &cfg.loss)?;
+        let h = crate::slots::losses::usage_entropy(&out.attn_masks)?.mean_all()?;
+        let w = chunk.len() as f64;
+        for (s, v) in sums
+            .iter_mut()
+            .zip([&l.total, &l.l_rec, &l.l_sem, &l.l_pen, &h])
+        {
+            *s += scalar(v)? * w;
+        }
+        n += chunk.len();
+    }
+    let a = |i: usize| sums[i] / n as f64;
+    Ok(Some(StepStats {
+        total: a(0),
+        l_rec: a(1),
+        l_sem: a(2),
+        l_pen: a(3),
+        usage_entropy: a(4),
+        grad_norm: 0.0,
+    }))
+}
+
+/// Save the trained module for stage 2 and `storm discover`: `DIR/module.safetensors` + `DIR/module.json`.
+pub fn export_module(dir: &Path, map: &VarMap, info: &ModuleInfo) -> Result<()> {
+    crate::util::fs::save_safetensors(&dir.join("module.safetensors"), &varmap_tensors(map))?;
+    let json = serde_json::to_vec_pretty(info)?;
+    crate::util::fs::atomic_write(&dir.join("module.json"), &json)?;
+    Ok(())
+}
+
+/// Load a module written by [`export_module`] (a run folder or the folder holding module.json).
+pub fn load_module(dir: &Path, device: &Device) -> Result<(StormModule, VarMap, ModuleInfo)> {
+    let info_path = dir.join("module.json");
+    let text = std::fs::read_to_string(&info_path).map_err(|e| {
+        err(format!(
+            "{}: {e} (is this a `storm pretrain` run folder?)",
+            info_path.display()
+        ))
+    })?;
+    let info: ModuleInfo =
+        serde_json::from_str(&text).map_err(|e| err(format!("{}: {e}", info_path.display())))?;
+    let map = VarMap::new();
+    let module = StormModule::new(&info.slots, trainable(&map, Rng::new(0), device))?;
+    let w = dir.join("module.safetensors");
+    let tensors = candle_core::safetensors::load(&w, device)
+        .map_err(|e| err(format!("{}: {e}", w.display())))?;
+    load_varmap(&map, &tensors, &w)?;
+    Ok((module, map, info))
+}
+
+/// The result of a run.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    pub first: Option<StepStats>,
+    pub last: Option<StepStats>,
+    pub steps: u64,
+    pub val: Option<StepStats>,
+}
+
+/// Train on `train_scenes`, validate on `val_scenes`, write everything under `run`.
+#[allow(clippy::too_many_arguments)]
+pub fn train(
+    cfg: &PretrainConfig,
+    frozen: &Frozen,
+    train_scenes: &[&Scene],
+    val_scenes: &[&Scene],
+    run: &RunDir,
+    opts: &PretrainOptions,
+    device: &Device,
+) -> Result<RunSummary> {
+    if train_scenes.is_empty() {
+        return Err(err(
+            "no training images (check the data folder and data.val_images)",
+        ));
+    }
+    let map = VarMap::new();
+    let module = StormModule::new(
+        &cfg.slots,
+        trainable(&map, Rng::stream(cfg.run.seed, "init"), device),
+    )?;
+    let mut opt = AdamW::new(&map, cfg.optim.adamw.clone())?;
+    let mut state = TrainState {
+        step: 0,
+        epoch: 0,
+        pos: 0,
+        noise_rng: Rng::stream(cfg.run.seed, "slot-noise"),
+    };
+    if opts.resume {
+        let dir = run.latest()?;
+        let ck = RunDir::load::<TrainState>(&dir, device)?;
+        load_varmap(&map, &ck.model, &dir.join("model.safetensors"))?;
+        opt.load_state(&ck.optim, ck.state.step)?;
+        state = ck.state;
+    }
+    run.write_config(cfg)?;
+    let mut log = MetricsLog::open(&run.metrics_path(), opts.resume.then_some(state.step))?;
+    let total = cfg.optim.steps;
+    let end = opts.stop_at.map_or(total, |s| s.min(total));
+    let bar = crate::util::progress::bar(end.saturating_sub(state.step), "pretrain");
+    if opts.quiet {
+        bar.finish_and_clear();
+    }
+    let (mut first, mut last) = (None, None);
+    let t0 = Instant::now();
+    let start = state.step;
+    let save = |state: &TrainState, opt: &AdamW| -> Result<()> {
+        run.save(
+            state.step,
+            &varmap_tensors(&map),
+            &opt.state_tensors(),
+            state,
+        )?;
+        Ok(())
+    };
+    while state.step < end {
+        let idx = next_indices(
+            &mut state,
+            train_scenes.len(),
+            cfg.optim.batch_size,
+            cfg.run.seed,
+        );
+        let batch = make_batch(
+            frozen,
+            train_scenes,
+            &idx,
+            cfg.slots.num_slots,
+            cfg.run.seed,
+            state.step,
+            device,
+        )?;
+        let lr = warmup_cosine(&cfg.optim.schedule, state.step, total);
+        let stats = step(&module, &mut opt, &batch, cfg, lr, &mut state.noise_rng)?;
+        if !stats.total.is_finite() {
+            return Err(err(format!(
+                "loss became {} at step {}: lower optim.schedule.lr",
+                stats.total,
+                state.step + 1
+            )));
+        }
+        state.step += 1;
+        first.get_or_insert(stats);
+        last = Some(stats);
+        let rate = (state.step - start) as f64 / t0.elapsed().as_secs_f64();
+        log.write(&serde_json::json!({
+            "step": state.step, "lr": lr, "loss": stats.total, "l_rec": stats.l_rec, "l_sem": stats.l_sem,
+            "l_pen": stats.l_pen, "usage_entropy": stats.usage_entropy, "grad_norm": stats.grad_norm,
+            "epoch": state.epoch, "it_per_s": rate,
+        }))?;
+        bar.set_message(format!(
+            "pretrain loss {:.4} rec {:.4} sem {:.3} pen {:.3}",
+            stats.total, stats.l_rec, stats.l_sem, stats.l_pen
+        ));
+        bar.inc(1);
+        if state.step % cfg.run.checkpoint_every == 0 {
+            save(&state, &opt)?;
+        }
+        if cfg.run.validate_every > 0 && state.step % cfg.run.validate_every == 0 {
+            if let Some(v) = validate_losses(&module, frozen, val_scenes, cfg, device)? {
+                log.write(&serde_json::json!({"step": state.step, "val_loss": v.total, "val_l_rec": v.l_rec,
+                    "val_l_sem": v.l_sem, "val_l_pen": v.l_pen, "val_usage_entropy": v.usage_entropy}))?;
+            }
+        }
+    }
+    bar.finish_and_clear();
+    if state.step % cfg.run.checkpoint_every != 0 || state.step == 0 {
+        save(&state, &opt)?;
+    }
+    let val = validate_losses(&module, frozen, val_scenes, cfg, device)?;
+    if let Some(v) = &val {
+        log.write(&serde_json::json!({"step": state.step, "val_loss": v.total, "val_l_rec": v.l_rec,
+            "val_l_sem": v.l_sem, "val_l_pen": v.l_pen, "val_usage_entropy": v.usage_entropy, "final": true}))?;
+    }
+    export_module(
+        &run.root,
+        &map,
+        &ModuleInfo {
+            slots: cfg.slots.clone(),
+            models: cfg.models.clone(),
+            step: state.step,
+        },
+    )?;
+    Ok(RunSummary {
+        first,
+        last,
+        steps: state.step,
+        val,
+    })
+}
+
+/// The COCO or VG-COCO folder as scenes, train and validation split by id order.
+pub fn split_scenes(mut scenes: Vec<Scene>, cfg: &DataConfig) -> (Vec<Scene>, Vec<Scene>) {
+    scenes.sort_by(|a, b| a.id.cmp(&b.id));
+    let n_val = cfg.val_images.min(scenes.len());
+    let val = scenes.split_off(scenes.len() - n_val);
+    if let Some(m) = cfg.max_images {
+        scenes.truncate(m);
+    }
+    (scenes, val)
+}
