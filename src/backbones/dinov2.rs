@@ -171,7 +171,7 @@ impl Layer {
         let att = vb.pp("attention");
         let mlp = if cfg.use_swiglu_ffn {
             let hidden = (d as f64 * cfg.mlp_ratio) as usize;
-            let hidden = ((hidden * 2 / 3) + 7) / 8 * 8;
+            let hidden = (hidden * 2 / 3).div_ceil(8) * 8;
             Ffn::SwiGlu {
                 weights_in: Linear::new(d, 2 * hidden, true, vb.pp("mlp.weights_in"))?,
                 weights_out: Linear::new(hidden, d, true, vb.pp("mlp.weights_out"))?,

@@ -14,8 +14,24 @@ use crate::backbones::Backbone;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// What to time: `backbone`.
+    /// What to time: `backbone` (images/s of the frozen encoders) or `pretrain-step` (one stage-1
+    /// training step on cached features, the same sizes as `../shared/bench/torch_storm_step.py`).
     pub what: String,
+    /// pretrain-step: patches N.
+    #[arg(long, default_value_t = 256)]
+    pub patches: usize,
+    /// pretrain-step: frozen feature width F.
+    #[arg(long, default_value_t = 768)]
+    pub feat: usize,
+    /// pretrain-step: dense CLIP / text width E.
+    #[arg(long, default_value_t = 512)]
+    pub clip_dim: usize,
+    /// pretrain-step: slots K.
+    #[arg(long, default_value_t = 7)]
+    pub slots: usize,
+    /// pretrain-step: decoder hidden width (3 layers).
+    #[arg(long, default_value_t = 2048)]
+    pub dec_hidden: usize,
     /// Batch sizes, comma-separated.
     #[arg(long, default_value = "1,8")]
     pub batch: String,
@@ -50,9 +66,66 @@ fn random_weights<T>(
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
-    if args.what != "backbone" {
-        bail!("unknown benchmark `{}`: expected `backbone`", args.what);
+    match args.what.as_str() {
+        "backbone" => backbone(args, device),
+        "pretrain-step" => pretrain_step(args, device),
+        other => bail!("unknown benchmark `{other}`: expected `backbone` or `pretrain-step`"),
     }
+}
+
+/// One stage-1 step (forward, backward, clipping, AdamW) on random cached features, with 4 of
+/// the K slots conditioned, as the PyTorch reference step does.
+fn pretrain_step(args: Args, device: &Device) -> Result<()> {
+    use crate::slots::{LossConfig, SlotInit, SlotsConfig, StormModule};
+    use crate::train::optim::{AdamW, AdamWConfig};
+    use crate::util::rng::Rng;
+    let batch: usize = args.batch.split(',').next().unwrap_or("16").trim().parse()?;
+    let cfg = SlotsConfig {
+        num_slots: args.slots,
+        feature_dim: args.feat,
+        num_patches: args.patches,
+        text_dim: args.clip_dim,
+        decoder_hidden: vec![args.dec_hidden; 3],
+        ..SlotsConfig::default()
+    };
+    let map = VarMap::new();
+    let module = StormModule::new(&cfg, crate::nn::init::trainable(&map, Rng::new(0), device))?;
+    let mut opt = AdamW::new(&map, AdamWConfig::default())?;
+    let mut r = Rng::new(1);
+    let mut randn = |shape: (usize, usize, usize)| Tensor::from_vec(r.normal_vec(shape.0 * shape.1 * shape.2, 0.0, 1.0), shape, device);
+    let feats = randn((batch, args.patches, args.feat))?;
+    let clip = randn((batch, args.patches, args.clip_dim))?;
+    let text = randn((batch, args.slots, args.clip_dim))?;
+    let mask: Vec<f32> = (0..batch * args.slots).map(|i| if i % args.slots < 4 { 1.0 } else { 0.0 }).collect();
+    let init = SlotInit { text, mask: Tensor::from_vec(mask, (batch, args.slots), device)? };
+    let loss_cfg = LossConfig::default();
+    let mut noise = Rng::new(2);
+    let mut one = || -> Result<f64> {
+        let out = module.forward(&feats, &init, &mut noise)?;
+        let l = module.losses(&out, &feats, &clip, &init, &loss_cfg)?;
+        let mut grads = l.total.backward()?;
+        crate::train::clip_grad::clip_grad_norm(&mut grads, opt.vars(), 1.0)?;
+        opt.apply(&grads, 4e-4)?;
+        Ok(l.total.to_scalar::<f32>()? as f64)
+    };
+    one()?; // warm-up, as the reference runs two untimed steps
+    one()?;
+    let t0 = Instant::now();
+    for _ in 0..args.iters {
+        one()?;
+    }
+    let per = t0.elapsed().as_secs_f64() / args.iters as f64;
+    let params: usize = map.all_vars().iter().map(|v| v.elem_count()).sum();
+    println!(
+        "{}",
+        serde_json::json!({"impl": "storm (candle 0.11)", "threads": candle_core::utils::get_num_threads(),
+            "batch": batch, "patches": args.patches, "feat": args.feat, "dec_hidden": args.dec_hidden,
+            "ms_per_step": per * 1e3, "steps_per_s": 1.0 / per, "params": params})
+    );
+    Ok(())
+}
+
+fn backbone(args: Args, device: &Device) -> Result<()> {
     let batches: Vec<usize> = args
         .batch
         .split(',')

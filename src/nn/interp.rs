@@ -187,7 +187,8 @@ mod tests {
         // The end-point overshoot is what clamped bicubic does.
         let m = bicubic_weights(2, 4, Scale::FromSizes);
         let out: Vec<f32> = m.chunks(2).map(|r| r[1]).collect();
-        let want = [-0.10546875, 0.2265625, 0.7734375, 1.10546875];
+        #[allow(clippy::excessive_precision)]
+        let want = [-0.10546875f32, 0.2265625, 0.7734375, 1.10546875];
         for (a, b) in out.iter().zip(want) {
             assert!((a - b).abs() < 1e-6, "{out:?}");
         }

@@ -137,7 +137,7 @@ impl PretrainConfig {
         if self.run.checkpoint_every == 0 {
             return Err(err("run.checkpoint_every must be positive"));
         }
-        if !(self.loss.tau > 0.0) {
+        if self.loss.tau.is_nan() || self.loss.tau <= 0.0 {
             return Err(err(format!(
                 "loss.tau must be positive, got {}",
                 self.loss.tau
