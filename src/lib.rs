@@ -17,6 +17,7 @@ pub mod checkpoint;
 pub mod cli;
 pub mod data;
 pub mod nn;
+pub mod pipeline;
 pub mod slots;
 pub mod train;
 pub mod util;

@@ -4,6 +4,7 @@
 use std::path::Path;
 
 /// (folder, folders it may import besides itself and `util`).
+#[rustfmt::skip]
 const RULES: &[(&str, &[&str])] = &[
     ("util", &[]),
     ("nn", &[]),
@@ -13,33 +14,10 @@ const RULES: &[(&str, &[&str])] = &[
     ("backbones", &["nn"]),
     ("slots", &["nn"]),
     ("envs", &["data"]),
-    ("policy", &["nn", "data", "slots", "backbones"]),
-    (
-        "eval",
-        &[
-            "nn",
-            "data",
-            "checkpoint",
-            "backbones",
-            "slots",
-            "policy",
-            "envs",
-            "viz",
-        ],
-    ),
-    (
-        "train",
-        &[
-            "nn",
-            "data",
-            "checkpoint",
-            "backbones",
-            "slots",
-            "policy",
-            "eval",
-            "viz",
-        ],
-    ),
+    ("pipeline", &["nn", "data", "checkpoint", "backbones", "slots"]),
+    ("policy", &["nn", "data", "checkpoint", "slots", "backbones", "pipeline"]),
+    ("eval", &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "envs", "viz"]),
+    ("train", &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "eval", "viz"]),
 ];
 
 fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
@@ -59,11 +37,14 @@ fn imports_point_one_way() {
     let mut violations = Vec::new();
     for (folder, allowed) in RULES {
         let dir = src.join(folder);
-        if !dir.is_dir() {
-            continue;
-        }
+        let single = src.join(format!("{folder}.rs"));
         let mut files = Vec::new();
-        rust_files(&dir, &mut files);
+        if dir.is_dir() {
+            rust_files(&dir, &mut files);
+        }
+        if single.is_file() {
+            files.push(single);
+        }
         for f in files {
             let text = std::fs::read_to_string(&f).unwrap();
             for (i, line) in text.lines().enumerate() {

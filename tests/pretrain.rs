@@ -108,7 +108,7 @@ fn resume_reproduces_the_uninterrupted_run() {
         true,
     )
     .unwrap();
-    pretrain::resolve_slots(&mut cfg, &frozen).unwrap();
+    frozen.models.resolve_slots(&mut cfg.slots).unwrap();
     assert_eq!(
         (
             cfg.slots.feature_dim,
@@ -162,7 +162,7 @@ fn resume_reproduces_the_uninterrupted_run() {
     assert_eq!(la, lb, "resumed loss curve differs");
 
     // The exported module loads and reproduces the saved weights.
-    let (module, _, info) = pretrain::load_module(&full.root, &dev).unwrap();
+    let (module, _, info) = storm::pipeline::load_module(&full.root, &dev).unwrap();
     assert_eq!(info.step, 6);
     assert_eq!(module.cfg, cfg.slots);
     // A resume without a checkpoint is a clear error.

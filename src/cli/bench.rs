@@ -79,7 +79,13 @@ fn pretrain_step(args: Args, device: &Device) -> Result<()> {
     use crate::slots::{LossConfig, SlotInit, SlotsConfig, StormModule};
     use crate::train::optim::{AdamW, AdamWConfig};
     use crate::util::rng::Rng;
-    let batch: usize = args.batch.split(',').next().unwrap_or("16").trim().parse()?;
+    let batch: usize = args
+        .batch
+        .split(',')
+        .next()
+        .unwrap_or("16")
+        .trim()
+        .parse()?;
     let cfg = SlotsConfig {
         num_slots: args.slots,
         feature_dim: args.feat,
@@ -92,12 +98,23 @@ fn pretrain_step(args: Args, device: &Device) -> Result<()> {
     let module = StormModule::new(&cfg, crate::nn::init::trainable(&map, Rng::new(0), device))?;
     let mut opt = AdamW::new(&map, AdamWConfig::default())?;
     let mut r = Rng::new(1);
-    let mut randn = |shape: (usize, usize, usize)| Tensor::from_vec(r.normal_vec(shape.0 * shape.1 * shape.2, 0.0, 1.0), shape, device);
+    let mut randn = |shape: (usize, usize, usize)| {
+        Tensor::from_vec(
+            r.normal_vec(shape.0 * shape.1 * shape.2, 0.0, 1.0),
+            shape,
+            device,
+        )
+    };
     let feats = randn((batch, args.patches, args.feat))?;
     let clip = randn((batch, args.patches, args.clip_dim))?;
     let text = randn((batch, args.slots, args.clip_dim))?;
-    let mask: Vec<f32> = (0..batch * args.slots).map(|i| if i % args.slots < 4 { 1.0 } else { 0.0 }).collect();
-    let init = SlotInit { text, mask: Tensor::from_vec(mask, (batch, args.slots), device)? };
+    let mask: Vec<f32> = (0..batch * args.slots)
+        .map(|i| if i % args.slots < 4 { 1.0 } else { 0.0 })
+        .collect();
+    let init = SlotInit {
+        text,
+        mask: Tensor::from_vec(mask, (batch, args.slots), device)?,
+    };
     let loss_cfg = LossConfig::default();
     let mut noise = Rng::new(2);
     let mut one = || -> Result<f64> {

@@ -16,17 +16,11 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-use crate::backbones::clip::{ClipDense, ClipText, DenseMode};
-use crate::backbones::dinov2::{Dinov2, PosInterp};
-use crate::backbones::preprocess::{
-    Preprocess, Resize, CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD,
-};
-use crate::backbones::tokenizer::ClipTokenizer;
-use crate::backbones::{Backbone, Weights};
 use crate::checkpoint::{load_varmap, varmap_tensors, RunDir};
 use crate::data::feature_cache::FeatureCache;
 use crate::data::image::RgbImage;
 use crate::nn::init::trainable;
+use crate::pipeline::{export_module, FrozenModels, ModelsConfig, ModuleInfo};
 use crate::slots::{LossConfig, SlotInit, SlotsConfig, StormModule};
 use crate::train::clip_grad::clip_grad_norm;
 use crate::train::optim::{AdamW, AdamWConfig};
@@ -34,8 +28,7 @@ use crate::train::schedule::{warmup_cosine, ScheduleConfig};
 use crate::util::log::MetricsLog;
 use crate::util::rng::Rng;
 
-type Error = Box<dyn std::error::Error + Send + Sync>;
-pub type Result<T> = std::result::Result<T, Error>;
+pub use crate::pipeline::{Error, Result};
 
 fn err(msg: impl Into<String>) -> Error {
     msg.into().into()
@@ -64,31 +57,6 @@ pub struct DataConfig {
     /// Use at most this many training images.
     #[serde(default)]
     pub max_images: Option<usize>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ModelsConfig {
-    /// DINOv2 checkpoint (directory, file or hub id).
-    pub dinov2: String,
-    /// CLIP checkpoint (text tower and dense patch features).
-    pub clip: String,
-    /// tokenizer.json or its folder (default: the CLIP checkpoint folder).
-    #[serde(default)]
-    pub tokenizer: Option<String>,
-    /// DINOv2 input size in pixels (square; paper: 224).
-    pub image_size: usize,
-    #[serde(default)]
-    pub dense: DenseMode,
-    #[serde(default)]
-    pub pos_interp: PosInterp,
-    /// Images per backbone forward pass while filling the cache.
-    #[serde(default = "default_feature_batch")]
-    pub feature_batch: usize,
-}
-
-fn default_feature_batch() -> usize {
-    16
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -176,52 +144,14 @@ pub struct TrainState {
     pub noise_rng: Rng,
 }
 
-/// Module identity written next to the exported weights, so stage 2 and `storm discover` load
-/// the module with the backbones and preprocessing it was trained on.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ModuleInfo {
-    pub slots: SlotsConfig,
-    pub models: ModelsConfig,
-    pub step: u64,
-}
-
-/// The frozen side of a run: backbones, tokenizer and the caches they fill.
+/// The frozen side of a run: the models and the caches of their outputs.
 pub struct Frozen {
-    pub dinov2: Dinov2,
-    pub clip_dense: ClipDense,
-    pub clip_text: ClipText,
-    pub tokenizer: ClipTokenizer,
-    pub grid: (usize, usize),
-    pub clip_size: usize,
+    pub models: FrozenModels,
     pub feature_cache: FeatureCache,
     pub text_cache: FeatureCache,
 }
 
-/// Preprocessing of the DINOv2 input (DINOSAUR's: short side to the size, centre crop) and of
-/// the CLIP input on the same crop at `grid × clip patch` pixels, so both grids coincide.
-pub fn preprocessors(image_size: usize, clip_size: usize) -> (Preprocess, Preprocess) {
-    let dino = Preprocess {
-        resize: Resize::ShortSideCrop {
-            short_side: image_size,
-            crop_h: image_size,
-            crop_w: image_size,
-        },
-        mean: IMAGENET_MEAN,
-        std: IMAGENET_STD,
-    };
-    let clip = Preprocess {
-        resize: Resize::ShortSideCrop {
-            short_side: clip_size,
-            crop_h: clip_size,
-            crop_w: clip_size,
-        },
-        mean: CLIP_MEAN,
-        std: CLIP_STD,
-    };
-    (dino, clip)
-}
-
-/// Resolve and load the frozen models, open the caches, and fill them for `scenes`.
+/// Load the frozen models, open the caches under `cache_root`, and fill them for `scenes`.
 pub fn prepare_frozen(
     cfg: &PretrainConfig,
     scenes: &[&Scene],
@@ -229,31 +159,19 @@ pub fn prepare_frozen(
     device: &Device,
     quiet: bool,
 ) -> Result<Frozen> {
+    let models = FrozenModels::load(&cfg.models, device)?;
     let m = &cfg.models;
-    let dw = Weights::resolve(&m.dinov2)?;
-    let cw = Weights::resolve(&m.clip)?;
-    let dinov2 = Dinov2::load(&dw, m.pos_interp, DType::F32, device)?;
-    let clip_dense = ClipDense::load(&cw, m.dense, DType::F32, device)?;
-    let clip_text = ClipText::load(&cw, DType::F32, device)?;
-    let tok_path = m
-        .tokenizer
-        .as_ref()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| cw.dir.clone());
-    let tokenizer = ClipTokenizer::load(&tok_path)?;
-    let grid = dinov2.patch_grid(m.image_size, m.image_size)?;
-    let clip_size = grid.0 * clip_dense.vision.cfg.patch_size;
     let key = serde_json::json!({
         "kind": "stage1-features",
-        "dinov2": dw.fingerprint()?, "clip": cw.fingerprint()?,
-        "image_size": m.image_size, "clip_size": clip_size, "dense": m.dense, "pos_interp": m.pos_interp,
+        "dinov2": models.dinov2_weights.fingerprint()?, "clip": models.clip_weights.fingerprint()?,
+        "image_size": m.image_size, "clip_size": models.clip_size, "dense": m.dense, "pos_interp": m.pos_interp,
         "dinov2_layer": "last-block-no-final-norm",
     });
     let mut feature_cache = FeatureCache::open(cache_root, &key)?;
-    let text_key = serde_json::json!({"kind": "clip-text", "clip": cw.fingerprint()?, "tokenizer": tok_path.display().to_string()});
+    let text_key = serde_json::json!({"kind": "clip-text", "clip": models.clip_weights.fingerprint()?,
+        "tokenizer": models.tokenizer_path.display().to_string()});
     let mut text_cache = FeatureCache::open(cache_root, &text_key)?;
 
-    let (pre_dino, pre_clip) = preprocessors(m.image_size, clip_size);
     let by_id: HashMap<&str, &Scene> = scenes.iter().map(|s| (s.id.as_str(), *s)).collect();
     let ids: Vec<String> = scenes.iter().map(|s| s.id.clone()).collect();
     let todo = feature_cache.missing(&ids).len();
@@ -265,15 +183,9 @@ pub fn prepare_frozen(
         &ids,
         m.feature_batch,
         |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
-            let images: Vec<(&[u8], usize, usize)> = chunk
-                .iter()
-                .map(|id| {
-                    let im = &by_id[id.as_str()].image;
-                    (im.data.as_slice(), im.height, im.width)
-                })
-                .collect();
-            let dino = dinov2.patch_features(&pre_dino.apply_batch(&images, device)?)?;
-            let clip = clip_dense.patch_features(&pre_clip.apply_batch(&images, device)?)?;
+            let images: Vec<&RgbImage> = chunk.iter().map(|id| &by_id[id.as_str()].image).collect();
+            let dino = models.dinov2_features(&images, device)?;
+            let clip = models.clip_features(&images, device)?;
             (0..chunk.len())
                 .map(|i| {
                     Ok(HashMap::from([
@@ -298,44 +210,18 @@ pub fn prepare_frozen(
         64,
         |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
             let texts: Vec<&str> = chunk.iter().map(String::as_str).collect();
-            let out = clip_text.forward(&tokenizer.encode_batch(&texts)?)?;
+            let embeds = models.text_embeddings(&texts)?;
             (0..chunk.len())
-                .map(|i| Ok(HashMap::from([("embeds".to_string(), out.embeds.get(i)?)])))
+                .map(|i| Ok(HashMap::from([("embeds".to_string(), embeds.get(i)?)])))
                 .collect()
         },
         |_| {},
     )?;
     Ok(Frozen {
-        dinov2,
-        clip_dense,
-        clip_text,
-        tokenizer,
-        grid,
-        clip_size,
+        models,
         feature_cache,
         text_cache,
     })
-}
-
-/// Fill the derived widths of the slots config from the backbones.
-pub fn resolve_slots(cfg: &mut PretrainConfig, frozen: &Frozen) -> Result<()> {
-    let f = frozen.dinov2.cfg.hidden_size;
-    let n = frozen.grid.0 * frozen.grid.1;
-    let e = frozen.clip_dense.vision.projection_dim;
-    for (name, slot, want) in [
-        ("feature_dim", &mut cfg.slots.feature_dim, f),
-        ("num_patches", &mut cfg.slots.num_patches, n),
-        ("text_dim", &mut cfg.slots.text_dim, e),
-    ] {
-        if *slot == 0 {
-            *slot = want;
-        } else if *slot != want {
-            return Err(err(format!(
-                "slots.{name} = {slot} but the backbones give {want}: remove it from the config"
-            )));
-        }
-    }
-    Ok(())
 }
 
 /// CTRL-O's choice of which nouns condition slots: all of them, in order, when there are at most
@@ -370,7 +256,7 @@ pub fn make_batch(
     step: u64,
     device: &Device,
 ) -> Result<Batch> {
-    let e = frozen.clip_dense.vision.projection_dim;
+    let e = frozen.models.widths().2;
     let mut feats = Vec::with_capacity(idx.len());
     let mut clips = Vec::with_capacity(idx.len());
     let mut texts = Vec::with_capacity(idx.len());
@@ -508,34 +394,6 @@ pub fn validate_losses(
         usage_entropy: a(4),
         grad_norm: 0.0,
     }))
-}
-
-/// Save the trained module for stage 2 and `storm discover`: `DIR/module.safetensors` + `DIR/module.json`.
-pub fn export_module(dir: &Path, map: &VarMap, info: &ModuleInfo) -> Result<()> {
-    crate::util::fs::save_safetensors(&dir.join("module.safetensors"), &varmap_tensors(map))?;
-    let json = serde_json::to_vec_pretty(info)?;
-    crate::util::fs::atomic_write(&dir.join("module.json"), &json)?;
-    Ok(())
-}
-
-/// Load a module written by [`export_module`] (a run folder or the folder holding module.json).
-pub fn load_module(dir: &Path, device: &Device) -> Result<(StormModule, VarMap, ModuleInfo)> {
-    let info_path = dir.join("module.json");
-    let text = std::fs::read_to_string(&info_path).map_err(|e| {
-        err(format!(
-            "{}: {e} (is this a `storm pretrain` run folder?)",
-            info_path.display()
-        ))
-    })?;
-    let info: ModuleInfo =
-        serde_json::from_str(&text).map_err(|e| err(format!("{}: {e}", info_path.display())))?;
-    let map = VarMap::new();
-    let module = StormModule::new(&info.slots, trainable(&map, Rng::new(0), device))?;
-    let w = dir.join("module.safetensors");
-    let tensors = candle_core::safetensors::load(&w, device)
-        .map_err(|e| err(format!("{}: {e}", w.display())))?;
-    load_varmap(&map, &tensors, &w)?;
-    Ok((module, map, info))
 }
 
 /// The result of a run.

@@ -1,0 +1,223 @@
+//! Level 3: the STORM module together with the frozen models it runs on (paper Fig. 1a): DINOv2
+//! for the features the slots decompose, dense CLIP for the semantic loss, the CLIP text tower
+//! for noun embeddings — plus the preprocessing that puts both patch grids on the same crop.
+//! Stage 1, stage 2 and `storm discover` all build the module through here, so an exported
+//! module is always run on the backbones and input size it was trained with.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use crate::backbones::clip::{ClipDense, ClipText, DenseMode};
+use crate::backbones::dinov2::{Dinov2, PosInterp};
+use crate::backbones::preprocess::{
+    Preprocess, Resize, CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD,
+};
+use crate::backbones::tokenizer::ClipTokenizer;
+use crate::backbones::{Backbone, Weights};
+use crate::checkpoint::{load_varmap, varmap_tensors};
+use crate::data::image::RgbImage;
+use crate::nn::init::trainable;
+use crate::slots::{SlotsConfig, StormModule};
+use crate::util::rng::Rng;
+
+pub type Error = Box<dyn std::error::Error + Send + Sync>;
+pub type Result<T> = std::result::Result<T, Error>;
+
+fn err(msg: impl Into<String>) -> Error {
+    msg.into().into()
+}
+
+/// Which frozen models a STORM module runs on, and at what input size.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelsConfig {
+    /// DINOv2 checkpoint (directory, file or hub id).
+    pub dinov2: String,
+    /// CLIP checkpoint (text tower and dense patch features).
+    pub clip: String,
+    /// tokenizer.json or its folder (default: the CLIP checkpoint folder).
+    #[serde(default)]
+    pub tokenizer: Option<String>,
+    /// DINOv2 input size in pixels (square; paper: 224).
+    pub image_size: usize,
+    #[serde(default)]
+    pub dense: DenseMode,
+    #[serde(default)]
+    pub pos_interp: PosInterp,
+    /// Images per backbone forward pass.
+    #[serde(default = "default_feature_batch")]
+    pub feature_batch: usize,
+}
+
+fn default_feature_batch() -> usize {
+    16
+}
+
+/// Written next to an exported module (`module.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ModuleInfo {
+    pub slots: SlotsConfig,
+    pub models: ModelsConfig,
+    /// Training steps the weights have seen.
+    pub step: u64,
+}
+
+/// The frozen models of a run, loaded.
+pub struct FrozenModels {
+    pub dinov2: Dinov2,
+    pub clip_dense: ClipDense,
+    pub clip_text: ClipText,
+    pub tokenizer: ClipTokenizer,
+    pub dinov2_weights: Weights,
+    pub clip_weights: Weights,
+    pub tokenizer_path: PathBuf,
+    /// DINOv2 patch grid at `image_size` (the CLIP grid is made equal).
+    pub grid: (usize, usize),
+    /// CLIP input size: `grid × CLIP patch`.
+    pub clip_size: usize,
+    pub dinov2_pre: Preprocess,
+    pub clip_pre: Preprocess,
+}
+
+impl FrozenModels {
+    pub fn load(m: &ModelsConfig, device: &Device) -> Result<Self> {
+        let dinov2_weights = Weights::resolve(&m.dinov2)?;
+        let clip_weights = Weights::resolve(&m.clip)?;
+        let dinov2 = Dinov2::load(&dinov2_weights, m.pos_interp, DType::F32, device)?;
+        let clip_dense = ClipDense::load(&clip_weights, m.dense, DType::F32, device)?;
+        let clip_text = ClipText::load(&clip_weights, DType::F32, device)?;
+        let tokenizer_path = m
+            .tokenizer
+            .as_ref()
+            .map(PathBuf::from)
+            .unwrap_or_else(|| clip_weights.dir.clone());
+        let tokenizer = ClipTokenizer::load(&tokenizer_path)?;
+        let grid = dinov2.patch_grid(m.image_size, m.image_size)?;
+        let clip_size = grid.0 * clip_dense.vision.cfg.patch_size;
+        let (dinov2_pre, clip_pre) = preprocessors(m.image_size, clip_size);
+        Ok(Self {
+            dinov2,
+            clip_dense,
+            clip_text,
+            tokenizer,
+            dinov2_weights,
+            clip_weights,
+            tokenizer_path,
+            grid,
+            clip_size,
+            dinov2_pre,
+            clip_pre,
+        })
+    }
+
+    /// The widths a module on these backbones has: (F, N, E).
+    pub fn widths(&self) -> (usize, usize, usize) {
+        (
+            self.dinov2.cfg.hidden_size,
+            self.grid.0 * self.grid.1,
+            self.clip_dense.vision.projection_dim,
+        )
+    }
+
+    /// Fill `slots`' backbone-given widths (0 = unset); a set width that disagrees is an error.
+    pub fn resolve_slots(&self, slots: &mut SlotsConfig) -> Result<()> {
+        let (f, n, e) = self.widths();
+        for (name, slot, want) in [
+            ("feature_dim", &mut slots.feature_dim, f),
+            ("num_patches", &mut slots.num_patches, n),
+            ("text_dim", &mut slots.text_dim, e),
+        ] {
+            if *slot == 0 {
+                *slot = want;
+            } else if *slot != want {
+                return Err(err(format!("slots.{name} = {slot} but the backbones give {want}: remove it from the config")));
+            }
+        }
+        Ok(())
+    }
+
+    /// DINOv2 patch features `(B, N, F)` (last block, no final norm) of RGB images.
+    pub fn dinov2_features(&self, images: &[&RgbImage], device: &Device) -> Result<Tensor> {
+        let views: Vec<(&[u8], usize, usize)> = images
+            .iter()
+            .map(|im| (im.data.as_slice(), im.height, im.width))
+            .collect();
+        Ok(self
+            .dinov2
+            .patch_features(&self.dinov2_pre.apply_batch(&views, device)?)?)
+    }
+
+    /// Dense CLIP features `(B, N, E)` on the same crop and grid.
+    pub fn clip_features(&self, images: &[&RgbImage], device: &Device) -> Result<Tensor> {
+        let views: Vec<(&[u8], usize, usize)> = images
+            .iter()
+            .map(|im| (im.data.as_slice(), im.height, im.width))
+            .collect();
+        Ok(self
+            .clip_dense
+            .patch_features(&self.clip_pre.apply_batch(&views, device)?)?)
+    }
+
+    /// Projected CLIP-text embeddings `(n, E)` of `texts`.
+    pub fn text_embeddings(&self, texts: &[&str]) -> Result<Tensor> {
+        Ok(self
+            .clip_text
+            .forward(&self.tokenizer.encode_batch(texts)?)?
+            .embeds)
+    }
+}
+
+/// Preprocessing of the DINOv2 input (DINOSAUR's: short side to the size, centre crop, ImageNet
+/// statistics) and of the CLIP input on the same crop at `clip_size` pixels (OpenAI statistics).
+pub fn preprocessors(image_size: usize, clip_size: usize) -> (Preprocess, Preprocess) {
+    let dino = Preprocess {
+        resize: Resize::ShortSideCrop {
+            short_side: image_size,
+            crop_h: image_size,
+            crop_w: image_size,
+        },
+        mean: IMAGENET_MEAN,
+        std: IMAGENET_STD,
+    };
+    let clip = Preprocess {
+        resize: Resize::ShortSideCrop {
+            short_side: clip_size,
+            crop_h: clip_size,
+            crop_w: clip_size,
+        },
+        mean: CLIP_MEAN,
+        std: CLIP_STD,
+    };
+    (dino, clip)
+}
+
+/// Save a module for stage 2 and `storm discover`: `dir/module.safetensors` + `dir/module.json`.
+pub fn export_module(dir: &Path, map: &VarMap, info: &ModuleInfo) -> Result<()> {
+    crate::util::fs::save_safetensors(&dir.join("module.safetensors"), &varmap_tensors(map))?;
+    let json = serde_json::to_vec_pretty(info)?;
+    crate::util::fs::atomic_write(&dir.join("module.json"), &json)?;
+    Ok(())
+}
+
+/// Load a module written by [`export_module`] (a `storm pretrain` run folder).
+pub fn load_module(dir: &Path, device: &Device) -> Result<(StormModule, VarMap, ModuleInfo)> {
+    let info_path = dir.join("module.json");
+    let text = std::fs::read_to_string(&info_path).map_err(|e| {
+        err(format!(
+            "{}: {e} (is this a `storm pretrain` run folder?)",
+            info_path.display()
+        ))
+    })?;
+    let info: ModuleInfo =
+        serde_json::from_str(&text).map_err(|e| err(format!("{}: {e}", info_path.display())))?;
+    let map = VarMap::new();
+    let module = StormModule::new(&info.slots, trainable(&map, Rng::new(0), device))?;
+    let w = dir.join("module.safetensors");
+    let tensors = candle_core::safetensors::load(&w, device)
+        .map_err(|e| err(format!("{}: {e}", w.display())))?;
+    load_varmap(&map, &tensors, &w)?;
+    Ok((module, map, info))
+}
