@@ -21,3 +21,4 @@ pub mod pipeline;
 pub mod slots;
 pub mod train;
 pub mod util;
+pub mod viz;
