@@ -55,11 +55,19 @@ impl Linear {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let y = x.broadcast_matmul(&self.weight.t()?)?;
-        match &self.bias {
-            Some(b) => y.broadcast_add(b),
-            None => Ok(y),
-        }
+        // One 2-D gemm over all leading dimensions: (…, in) → (n, in) · (in, out).
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let lead: Vec<usize> = dims[..dims.len() - 1].to_vec();
+        let n: usize = lead.iter().product();
+        let y = x.reshape((n, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out = lead;
+        out.push(self.weight.dim(0)?);
+        y.reshape(out)
     }
 }
 
