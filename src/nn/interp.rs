@@ -114,6 +114,13 @@ pub fn bilinear_weights(n_in: usize, n_out: usize) -> Vec<f32> {
     m.into_iter().map(|v| v as f32).collect()
 }
 
+/// Source index of each output index for torch's `nearest-exact` (torchvision `NEAREST_EXACT`):
+/// `floor((o + 0.5) · n_in / n_out)`, clamped. Used to resize label masks, which must not blend.
+pub fn nearest_exact_indices(n_in: usize, n_out: usize) -> Vec<usize> {
+    let s = n_in as f64 / n_out as f64;
+    (0..n_out).map(|o| (((o as f64 + 0.5) * s).floor() as usize).min(n_in - 1)).collect()
+}
+
 /// The resampling filter for [`resize`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Filter {
@@ -192,6 +199,13 @@ mod tests {
         for (a, b) in out.iter().zip(want) {
             assert!((a - b).abs() < 1e-6, "{out:?}");
         }
+    }
+
+    #[test]
+    fn nearest_exact_matches_torch_rule() {
+        // floor((o + 0.5) · 4/6) = floor(0.33, 1, 1.67, 2.33, 3, 3.67) → [0, 1, 1, 2, 3, 3].
+        assert_eq!(nearest_exact_indices(4, 6), vec![0, 1, 1, 2, 3, 3]);
+        assert_eq!(nearest_exact_indices(6, 3), vec![1, 3, 5]);
     }
 
     #[test]
