@@ -16,8 +16,10 @@
 
 pub mod coco;
 pub mod image;
+pub mod nouns_select;
 pub mod npy;
 pub mod rle;
+pub mod synth;
 pub mod vgcoco;
 pub mod voc;
 
