@@ -2,8 +2,10 @@
 //! and writes its outputs atomically. The only users of clap and anyhow.
 
 mod bench;
+mod data;
 mod embed_text;
 mod features;
+mod synth;
 
 use clap::{Parser, Subcommand};
 
@@ -28,6 +30,10 @@ pub enum Command {
     EmbedText(embed_text::Args),
     /// Speed benchmarks on random-weight models at full size.
     Bench(bench::Args),
+    /// Inspect datasets (COCO, VG-COCO, VOC): summary and decoded masks.
+    Data(data::Args),
+    /// Procedural multi-object scenes in COCO format.
+    Synth(synth::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -40,5 +46,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Features(a) => features::run(a, &device),
         Command::EmbedText(a) => embed_text::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
+        Command::Data(a) => data::run(a),
+        Command::Synth(a) => synth::run(a),
     }
 }

@@ -1,0 +1,153 @@
+//! `storm data`: look into datasets on disk. `storm data inspect` decodes every image and mask of a
+//! COCO, VG-COCO or VOC dataset, prints a summary (images, objects, names), and with `--dump` writes
+//! each decoded instance mask as a u8 H×W tensor, for comparison with other tools (pycocotools).
+
+use std::collections::{BTreeMap, HashMap};
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::PathBuf;
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+
+use crate::data::{Dataset, Format, Mask};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    #[command(subcommand)]
+    pub command: DataCommand,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum DataCommand {
+    /// Decode a dataset, print a summary and optionally dump its instance masks.
+    Inspect(InspectArgs),
+}
+
+/// Dataset formats `storm data` understands; new formats add a variant here and an arm in `run`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum FormatArg {
+    /// COCO instances JSON + image folder.
+    Coco,
+    /// Webdataset tar shards in CTRL-O's VG-COCO layout (a .tar or a folder of them).
+    Vgcoco,
+    /// PASCAL VOC 2012 segmentation layout.
+    Voc,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct InspectArgs {
+    #[arg(long, value_enum)]
+    pub format: FormatArg,
+    /// Dataset root (COCO/VOC folder; VG-COCO shard or folder of shards).
+    #[arg(long)]
+    pub root: PathBuf,
+    /// COCO: the instances JSON (default ROOT/instances.json or ROOT/annotations/instances_*.json).
+    /// VOC: the image-set list (default ROOT/ImageSets/Segmentation/val.txt).
+    #[arg(long)]
+    pub ann: Option<PathBuf>,
+    /// Write every decoded instance mask (u8 H×W) to this .safetensors file: `ann_<annotation id>`
+    /// for COCO (crowd regions included), `<image id>_<instance index>` for VG-COCO and VOC.
+    #[arg(long)]
+    pub dump: Option<PathBuf>,
+    /// Only the first N images.
+    #[arg(long)]
+    pub limit: Option<usize>,
+}
+
+pub fn run(args: Args) -> Result<()> {
+    match args.command {
+        DataCommand::Inspect(a) => inspect(a),
+    }
+}
+
+fn mask_tensor(m: &Mask) -> Result<Tensor> {
+    Ok(Tensor::from_vec(
+        m.data.clone(),
+        (m.height, m.width),
+        &Device::Cpu,
+    )?)
+}
+
+fn inspect(args: InspectArgs) -> Result<()> {
+    let format = match args.format {
+        FormatArg::Coco => Format::Coco,
+        FormatArg::Vgcoco => Format::VgCoco,
+        FormatArg::Voc => Format::Voc,
+    };
+    let ds = Dataset::open(format, &args.root, args.ann.as_deref())
+        .with_context(|| format!("opening {} as {:?}", args.root.display(), args.format))?;
+    let n = args.limit.map_or(ds.len(), |l| l.min(ds.len()));
+
+    let mut objects = 0usize;
+    let mut empty = 0usize;
+    let mut with_ignore = 0usize;
+    let mut names: BTreeMap<String, usize> = BTreeMap::new();
+    let mut dump: HashMap<String, Tensor> = HashMap::new();
+    let pb = crate::util::progress::bar(n as u64, "decoding");
+    for i in 0..n {
+        let rec = ds.record(i)?;
+        objects += rec.masks.len();
+        empty += rec.masks.is_empty() as usize;
+        with_ignore += (rec.ignore.area() > 0) as usize;
+        for name in &rec.names {
+            *names.entry(name.clone()).or_default() += 1;
+        }
+        if args.dump.is_some() {
+            match &ds {
+                // COCO masks are named by annotation id, crowd regions included, as pycocotools
+                // `annToMask` would be asked for them.
+                Dataset::Coco(coco) => {
+                    for ann in coco.annotations_of(i) {
+                        dump.insert(
+                            format!("ann_{}", ann.id),
+                            mask_tensor(&coco.annotation_mask(ann)?)?,
+                        );
+                    }
+                }
+                _ => {
+                    for (k, m) in rec.masks.iter().enumerate() {
+                        dump.insert(format!("{}_{k}", rec.id), mask_tensor(m)?);
+                    }
+                }
+            }
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+
+    // The summary is written in one go; a closed pipe (`| head`) is not an error.
+    let mut out = String::new();
+    writeln!(out, "{:?} dataset at {}", args.format, args.root.display())?;
+    if let Dataset::VgCoco(v) = &ds {
+        writeln!(out, "shards: {}", v.shards().len())?;
+    }
+    writeln!(
+        out,
+        "images: {n}{}",
+        if n < ds.len() {
+            format!(" (of {})", ds.len())
+        } else {
+            String::new()
+        }
+    )?;
+    writeln!(out, "objects: {objects}")?;
+    writeln!(out, "images without objects: {empty}")?;
+    writeln!(out, "images with ignore regions: {with_ignore}")?;
+    writeln!(out, "names: {} distinct", names.len())?;
+    let mut by_count: Vec<(&String, &usize)> = names.iter().collect();
+    by_count.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
+    for (name, count) in by_count {
+        writeln!(out, "  {count:>6}  {name}")?;
+    }
+    if let Some(path) = &args.dump {
+        crate::util::fs::save_safetensors(path, &dump)?;
+        writeln!(out, "wrote {}: {} masks", path.display(), dump.len())?;
+    }
+    if let Err(e) = std::io::stdout().lock().write_all(out.as_bytes()) {
+        if e.kind() != std::io::ErrorKind::BrokenPipe {
+            return Err(e.into());
+        }
+    }
+    Ok(())
+}
