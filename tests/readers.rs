@@ -653,3 +653,36 @@ fn missing_and_malformed_annotation_files_are_named() {
     assert!(stderr.contains(&missing.display().to_string()), "{stderr}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn coco_root_in_the_official_layout_is_found() {
+    // ROOT/annotations/instances_val2017.json with images in ROOT/val2017/, as COCO ships.
+    let dir = temp_dir("official");
+    std::fs::create_dir_all(dir.join("annotations")).unwrap();
+    std::fs::create_dir_all(dir.join("val2017")).unwrap();
+    std::fs::copy(
+        fixture("coco-mini/instances.json"),
+        dir.join("annotations/instances_val2017.json"),
+    )
+    .unwrap();
+    for e in std::fs::read_dir(fixture("coco-mini/images")).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, dir.join("val2017").join(p.file_name().unwrap())).unwrap();
+    }
+    let ds = CocoDataset::open_root(&dir, None).unwrap();
+    assert_eq!(ds.image_dir(), dir.join("val2017"));
+    assert_eq!(ds.record(1).unwrap().masks.len(), 5);
+
+    // Two candidate annotation files: the error lists them instead of guessing.
+    std::fs::copy(
+        fixture("coco-mini/instances.json"),
+        dir.join("annotations/instances_train2017.json"),
+    )
+    .unwrap();
+    let msg = CocoDataset::open_root(&dir, None).unwrap_err().to_string();
+    assert!(
+        msg.contains("instances_train2017.json") && msg.contains("--ann"),
+        "{msg}"
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

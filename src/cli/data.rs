@@ -57,7 +57,11 @@ pub struct InspectArgs {
 
 pub fn run(args: Args) -> Result<()> {
     match args.command {
-        DataCommand::Inspect(a) => inspect(a),
+        DataCommand::Inspect(a) => match a.format {
+            FormatArg::Coco => inspect_images(a, Format::Coco),
+            FormatArg::Vgcoco => inspect_images(a, Format::VgCoco),
+            FormatArg::Voc => inspect_images(a, Format::Voc),
+        },
     }
 }
 
@@ -69,12 +73,8 @@ fn mask_tensor(m: &Mask) -> Result<Tensor> {
     )?)
 }
 
-fn inspect(args: InspectArgs) -> Result<()> {
-    let format = match args.format {
-        FormatArg::Coco => Format::Coco,
-        FormatArg::Vgcoco => Format::VgCoco,
-        FormatArg::Voc => Format::Voc,
-    };
+/// Image datasets (records with instance masks).
+fn inspect_images(args: InspectArgs, format: Format) -> Result<()> {
     let ds = Dataset::open(format, &args.root, args.ann.as_deref())
         .with_context(|| format!("opening {} as {:?}", args.root.display(), args.format))?;
     let n = args.limit.map_or(ds.len(), |l| l.min(ds.len()));
