@@ -231,6 +231,10 @@ fn vg() -> VgCocoDataset {
 fn vgcoco_fields_decode() {
     let ds = vg();
     assert_eq!(ds.len(), 6);
+    // A folder of shards opens the same samples.
+    let folder = VgCocoDataset::open(&fixture("vgcoco-mini")).unwrap();
+    assert_eq!(folder.len(), 6);
+    assert_eq!(folder.shards().len(), 1);
     let keys: Vec<&str> = (0..6).map(|i| ds.key(i)).collect();
     assert_eq!(keys, ["1000", "1001", "1002", "1003", "1004", "1005"]);
 

@@ -583,6 +583,57 @@ mod tests {
         assert!(masks_from_array(&wrong, 2, 3).is_err());
     }
 
+    /// A ustar header block for `name` with `size` bytes of type `kind`, checksum filled in.
+    fn header(name: &str, size: usize, kind: u8) -> Vec<u8> {
+        let mut h = vec![0u8; 512];
+        h[..name.len()].copy_from_slice(name.as_bytes());
+        h[100..107].copy_from_slice(b"0000644");
+        h[124..135].copy_from_slice(format!("{size:011o}").as_bytes());
+        h[156] = kind;
+        h[257..263].copy_from_slice(b"ustar\0");
+        h[263..265].copy_from_slice(b"00");
+        h[148..156].copy_from_slice(b"        ");
+        let sum: u32 = h.iter().map(|&b| b as u32).sum();
+        h[148..155].copy_from_slice(format!("{sum:06o}\0").as_bytes());
+        h
+    }
+
+    fn with_data(mut block: Vec<u8>, data: &[u8]) -> Vec<u8> {
+        block.extend_from_slice(data);
+        block.resize(block.len() + (512 - data.len() % 512) % 512, 0);
+        block
+    }
+
+    #[test]
+    fn long_names_from_gnu_and_pax_headers_name_the_next_member() {
+        let long = format!("{}/1000.name.json", "d".repeat(120));
+        let pax_name = format!("{}/1001.name.json", "e".repeat(130));
+        let pax_rec = format!("{} path={pax_name}\n", pax_name.len() + 10);
+        let mut tar = Vec::new();
+        tar.extend(with_data(
+            header("././@LongLink", long.len() + 1, b'L'),
+            format!("{long}\0").as_bytes(),
+        ));
+        tar.extend(with_data(header("ignored", 2, b'0'), b"[]"));
+        tar.extend(with_data(
+            header("PaxHeader", pax_rec.len(), b'x'),
+            pax_rec.as_bytes(),
+        ));
+        tar.extend(with_data(header("short", 5, b'0'), b"[\"a\"]"));
+        tar.extend(header("dir/", 0, b'5'));
+        tar.extend(with_data(header("1002.name.json", 2, 0), b"[]"));
+        tar.extend(vec![0u8; 1024]);
+        let path = std::env::temp_dir().join(format!("storm-tar-{}.tar", std::process::id()));
+        std::fs::write(&path, &tar).unwrap();
+        let members = index_tar(&path).unwrap();
+        std::fs::remove_file(&path).unwrap();
+        let names: Vec<&str> = members.iter().map(|m| m.name.as_str()).collect();
+        assert_eq!(names, [long.as_str(), pax_name.as_str(), "1002.name.json"]);
+        assert_eq!((members[1].size, members[2].size), (5, 2));
+        // Offsets point at the data: the long-name member's data follows its own header.
+        assert_eq!(members[0].offset, 512 * 3);
+    }
+
     #[test]
     fn octal_and_base256_sizes() {
         assert_eq!(parse_size(b"00000001750\0"), Some(1000));
