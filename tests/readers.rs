@@ -180,6 +180,7 @@ fn coco_crowd_regions_become_ignore_not_objects() {
         let rec = ds.record(index_of_image(&ds, image_id)).unwrap();
         assert_eq!(rec.id, image_id.to_string());
         assert_eq!(rec.names, names);
+        assert_eq!(ds.names(index_of_image(&ds, image_id)).unwrap(), names);
         assert_eq!(rec.masks.len(), objects.len());
         for (m, id) in rec.masks.iter().zip(objects) {
             assert_eq!(&m.data, golden[&format!("ann_{id}")].as_u8().unwrap());

@@ -287,17 +287,13 @@ impl CocoDataset {
         })
     }
 
-    /// Image `index` with its objects. The decoded image must have the size the JSON states.
-    pub fn record(&self, index: usize) -> Result<ImageRecord, DataError> {
-        let Targets {
-            masks,
-            class_ids,
-            names,
-            ignore,
-        } = self.targets(index)?;
+    /// The decoded image of entry `index`, which must have the size the JSON states (the masks are
+    /// decoded at that size).
+    pub fn image(&self, index: usize) -> Result<RgbImage, DataError> {
+        check_index(index, self.len())?;
         let im = &self.images[index];
         let path = self.image_dir.join(&im.file_name);
-        let image: RgbImage = image::load(&path)?;
+        let image = image::load(&path)?;
         if (image.height, image.width) != (im.height, im.width) {
             return Err(DataError::invalid(
                 &path,
@@ -311,6 +307,30 @@ impl CocoDataset {
                 ),
             ));
         }
+        Ok(image)
+    }
+
+    /// The object names of image `index` (crowd regions excluded, file order) without decoding
+    /// any mask: what slot conditioning needs during training.
+    pub fn names(&self, index: usize) -> Result<Vec<String>, DataError> {
+        check_index(index, self.len())?;
+        Ok(self
+            .annotations_of(index)
+            .filter(|a| a.iscrowd == 0)
+            .map(|a| self.categories[&a.category_id].clone())
+            .collect())
+    }
+
+    /// Image `index` with its objects. The decoded image must have the size the JSON states.
+    pub fn record(&self, index: usize) -> Result<ImageRecord, DataError> {
+        let Targets {
+            masks,
+            class_ids,
+            names,
+            ignore,
+        } = self.targets(index)?;
+        let image = self.image(index)?;
+        let im = &self.images[index];
         Ok(ImageRecord {
             id: im.id.to_string(),
             image,
