@@ -278,8 +278,9 @@ pub fn from_bbox(bbox: [f64; 4], height: usize, width: usize) -> Rle {
 
 /// A COCO polygon segmentation (list of polygons) as `annToMask` decodes it: each entry through
 /// `frPyObjects`, then their union (`merge`). A first entry of exactly four numbers makes
-/// pycocotools read every entry as an `[x, y, w, h]` box, which is reproduced. An empty list (on which
-/// pycocotools raises) gives an empty mask.
+/// pycocotools read every entry as an `[x, y, w, h]` box, which is reproduced. An empty list, or a
+/// first entry under four numbers (on both of which pycocotools raises), gives an empty mask rather
+/// than failing the whole dataset.
 pub fn polygons_to_mask(
     polys: &[Vec<f64>],
     height: usize,
