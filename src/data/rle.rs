@@ -413,6 +413,12 @@ mod tests {
             mixed,
             Err(RleError::MixedBoxes { index: 1, len: 8 })
         ));
+        // Lists pycocotools rejects decode to nothing rather than failing the dataset.
+        assert_eq!(polygons_to_mask(&[], 2, 2).unwrap(), vec![0; 4]);
+        assert_eq!(
+            polygons_to_mask(&[vec![1.0, 1.0]], 2, 2).unwrap(),
+            vec![0; 4]
+        );
     }
 
     #[test]
