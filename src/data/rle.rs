@@ -166,9 +166,9 @@ pub fn counts_from_string(s: &str) -> Result<Vec<u32>, RleError> {
     Ok(counts)
 }
 
-/// pycocotools `rleFrPoly`: the polygon `x0,y0,x1,y1,…` (pixel coordinates, pixel centres at
-/// integer + 0.5 … as COCO draws them) rasterised by walking its edges on a 5× upsampled grid and
-/// keeping the crossings of the column centres.
+/// pycocotools `rleFrPoly`: the polygon `x0,y0,x1,y1,…` (pixel coordinates with pixel edges at
+/// integers, so pixel `(x, y)` has its centre at `(x + 0.5, y + 0.5)`) rasterised by walking its
+/// edges on a 5× upsampled grid and keeping the crossings of the column centres.
 pub fn from_polygon(xy: &[f64], height: usize, width: usize) -> Rle {
     let k = xy.len() / 2;
     if k == 0 {
