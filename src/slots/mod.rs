@@ -75,19 +75,16 @@ impl Default for SlotsConfig {
 }
 
 impl SlotsConfig {
+    /// Check the choices a config file makes (the backbone widths may still be 0 = unresolved).
     pub fn validate(&self) -> std::result::Result<(), String> {
         let positive = [
-            ("num_slots", self.num_slots),
             ("slot_dim", self.slot_dim),
-            ("feature_dim", self.feature_dim),
-            ("num_patches", self.num_patches),
-            ("text_dim", self.text_dim),
             ("iterations", self.iterations),
             ("mlp_factor", self.mlp_factor),
         ];
         for (name, v) in positive {
             if v == 0 {
-                return Err(format!("slots.{name} must be positive, got 0 (the widths from the backbones are filled when a run resolves its config)"));
+                return Err(format!("slots.{name} must be positive, got 0"));
             }
         }
         if self.num_slots < 2 {
@@ -97,10 +94,18 @@ impl SlotsConfig {
             ));
         }
         if self.decoder_hidden.contains(&0) {
-            return Err(format!(
-                "slots.decoder_hidden must be positive widths, got {:?}",
-                self.decoder_hidden
-            ));
+            return Err(format!("slots.decoder_hidden must be positive widths, got {:?}", self.decoder_hidden));
+        }
+        Ok(())
+    }
+
+    /// [`Self::validate`] plus the backbone widths, which a module needs.
+    pub fn validate_resolved(&self) -> std::result::Result<(), String> {
+        self.validate()?;
+        for (name, v) in [("feature_dim", self.feature_dim), ("num_patches", self.num_patches), ("text_dim", self.text_dim)] {
+            if v == 0 {
+                return Err(format!("slots.{name} is 0: it must be set, or filled from the backbones before building the module"));
+            }
         }
         Ok(())
     }
@@ -130,7 +135,7 @@ pub struct StormModule {
 
 impl StormModule {
     pub fn new(cfg: &SlotsConfig, vb: VarBuilder) -> Result<Self> {
-        cfg.validate().map_err(candle_core::Error::Msg)?;
+        cfg.validate_resolved().map_err(candle_core::Error::Msg)?;
         let hidden = cfg.input_hidden.unwrap_or(cfg.feature_dim);
         Ok(Self {
             cfg: cfg.clone(),

@@ -18,6 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{load_varmap, varmap_tensors, RunDir};
 use crate::data::feature_cache::FeatureCache;
+use crate::data::nouns_select::select_nouns;
 use crate::data::image::RgbImage;
 use crate::nn::init::trainable;
 use crate::pipeline::{export_module, FrozenModels, ModelsConfig, ModuleInfo};
@@ -224,19 +225,6 @@ pub fn prepare_frozen(
     })
 }
 
-/// CTRL-O's choice of which nouns condition slots: all of them, in order, when there are at most
-/// K; otherwise K sampled without replacement. The rest of the slots are free.
-pub fn select_nouns<'a>(nouns: &'a [String], k: usize, rng: &mut Rng) -> Vec<&'a str> {
-    if nouns.len() <= k {
-        nouns.iter().map(String::as_str).collect()
-    } else {
-        rng.sample_indices(nouns.len(), k)
-            .into_iter()
-            .map(|i| nouns[i].as_str())
-            .collect()
-    }
-}
-
 /// A batch of cached inputs.
 pub struct Batch {
     pub ids: Vec<String>,
@@ -266,7 +254,7 @@ pub fn make_batch(
         let s = scenes[i];
         feats.push(frozen.feature_cache.get(&s.id, "dinov2", device)?);
         clips.push(frozen.feature_cache.get(&s.id, "clip", device)?);
-        let chosen = select_nouns(&s.nouns, k, &mut rng);
+        let chosen = select_nouns(&s.nouns, k, &mut rng).names;
         let mut rows = Vec::with_capacity(k);
         for noun in &chosen {
             rows.push(frozen.text_cache.get(noun, "embeds", device)?);
@@ -290,8 +278,9 @@ pub fn make_batch(
 
 /// The permutation of epoch `epoch`: a function of the seed alone, so the cursor is two numbers.
 fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
+    use rand::seq::SliceRandom;
     let mut order: Vec<usize> = (0..n).collect();
-    Rng::stream(seed ^ epoch.wrapping_mul(0xD1B5_4A32_D192_ED03), "data").shuffle(&mut order);
+    order.shuffle(&mut Rng::stream(seed ^ epoch.wrapping_mul(0xD1B5_4A32_D192_ED03), "data"));
     order
 }
 
@@ -535,9 +524,8 @@ pub fn train(
     })
 }
 
-/// The COCO or VG-COCO folder as scenes, train and validation split by id order.
+/// Split scenes (in the dataset's own order) into training and the last `val_images` held out.
 pub fn split_scenes(mut scenes: Vec<Scene>, cfg: &DataConfig) -> (Vec<Scene>, Vec<Scene>) {
-    scenes.sort_by(|a, b| a.id.cmp(&b.id));
     let n_val = cfg.val_images.min(scenes.len());
     let val = scenes.split_off(scenes.len() - n_val);
     if let Some(m) = cfg.max_images {

@@ -57,13 +57,6 @@ impl Rng {
         (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
 
-    /// Uniform integer in [0, n).
-    pub fn below(&mut self, n: usize) -> usize {
-        assert!(n > 0, "below(0)");
-        // Multiply-shift: bias below 2^-64 · n, far under anything measurable here.
-        ((self.next_u64() as u128 * n as u128) >> 64) as usize
-    }
-
     /// Standard normal.
     pub fn normal(&mut self) -> f64 {
         let u1 = 1.0 - self.uniform(); // (0, 1]
@@ -82,25 +75,24 @@ impl Rng {
             .map(|_| (lo + (hi - lo) * self.uniform()) as f32)
             .collect()
     }
+}
 
-    /// Fisher–Yates shuffle.
-    pub fn shuffle<T>(&mut self, xs: &mut [T]) {
-        for i in (1..xs.len()).rev() {
-            let j = self.below(i + 1);
-            xs.swap(i, j);
-        }
+/// So that code written against `rand`'s traits (sampling without replacement, shuffles) draws
+/// from the same saveable stream.
+impl rand::RngCore for Rng {
+    fn next_u32(&mut self) -> u32 {
+        (self.next_u64() >> 32) as u32
     }
 
-    /// `k` distinct indices of `0..n`, in sampled order (without replacement).
-    pub fn sample_indices(&mut self, n: usize, k: usize) -> Vec<usize> {
-        let mut idx: Vec<usize> = (0..n).collect();
-        let k = k.min(n);
-        for i in 0..k {
-            let j = i + self.below(n - i);
-            idx.swap(i, j);
+    fn next_u64(&mut self) -> u64 {
+        Rng::next_u64(self)
+    }
+
+    fn fill_bytes(&mut self, dst: &mut [u8]) {
+        for chunk in dst.chunks_mut(8) {
+            let v = Rng::next_u64(self).to_le_bytes();
+            chunk.copy_from_slice(&v[..chunk.len()]);
         }
-        idx.truncate(k);
-        idx
     }
 }
 
@@ -122,7 +114,7 @@ mod tests {
     }
 
     #[test]
-    fn normal_moments_and_sampling() {
+    fn normal_moments_and_rand_traits() {
         let mut r = Rng::new(1);
         let v = r.normal_vec(20000, 0.0, 1.0);
         let mean = v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
@@ -131,11 +123,17 @@ mod tests {
             mean.abs() < 0.03 && (var - 1.0).abs() < 0.05,
             "{mean} {var}"
         );
-        let s = r.sample_indices(10, 7);
-        let mut d = s.clone();
-        d.sort();
-        d.dedup();
-        assert_eq!(d.len(), 7);
-        assert!(s.iter().all(|&i| i < 10));
+        // Through rand's traits: a shuffle is a permutation, and it is seeded.
+        use rand::seq::SliceRandom;
+        let mut v: Vec<usize> = (0..10).collect();
+        v.shuffle(&mut r);
+        let mut sorted = v.clone();
+        sorted.sort();
+        assert_eq!(sorted, (0..10).collect::<Vec<_>>());
+        let mut w: Vec<usize> = (0..10).collect();
+        w.shuffle(&mut Rng::new(1));
+        let mut u: Vec<usize> = (0..10).collect();
+        u.shuffle(&mut Rng::new(1));
+        assert_eq!(w, u);
     }
 }

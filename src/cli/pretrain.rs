@@ -1,0 +1,100 @@
+//! `storm pretrain`: stage 1 on a COCO or VG-COCO folder (paper §III-A), resumable.
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Context, Result};
+use candle_core::Device;
+
+use crate::checkpoint::RunDir;
+use crate::data::{Dataset, Format, ImageRecord, FREE_NAME};
+use crate::train::pretrain::{self, DatasetFormat, PretrainConfig, PretrainOptions, Scene};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Run config (TOML); not needed with --resume, which reloads RUN/config.toml.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Dataset folder (COCO layout unless the config says `data.format = "vgcoco"`).
+    #[arg(long)]
+    pub data: PathBuf,
+    /// Run folder: config, metrics.jsonl, checkpoints, and the exported module.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Total training steps (overrides optim.steps; 0 writes the untrained module).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Continue the run in --out from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Stop after this step as an interruption would (the schedule still spans optim.steps).
+    #[arg(long)]
+    pub stop_at: Option<u64>,
+    /// Hide the progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// The scene stage 1 trains on: the image and the nouns of its instances (VG-COCO's "other"
+/// marks an unnamed instance and is never a noun).
+pub fn scene_of(rec: ImageRecord) -> Scene {
+    let nouns = rec.names.into_iter().filter(|n| n != FREE_NAME).collect();
+    Scene { id: rec.id, image: rec.image, nouns }
+}
+
+pub fn open_dataset(format: DatasetFormat, root: &std::path::Path, ann: Option<&std::path::Path>) -> Result<Dataset> {
+    let f = match format {
+        DatasetFormat::Coco => Format::Coco,
+        DatasetFormat::Vgcoco => Format::VgCoco,
+    };
+    Ok(Dataset::open(f, root, ann)?)
+}
+
+pub fn run(args: Args, device: &Device) -> Result<()> {
+    let run_dir = RunDir::new(&args.out);
+    let mut cfg: PretrainConfig = if args.resume {
+        run_dir.read_config()?
+    } else {
+        let Some(path) = &args.config else { bail!("--config is required unless --resume is given") };
+        if run_dir.latest().is_ok() {
+            bail!("{} already holds a run; pass --resume to continue it or choose another --out", args.out.display());
+        }
+        crate::util::config::load_toml(path)?
+    };
+    if let Some(s) = args.steps {
+        cfg.optim.steps = s;
+    }
+    cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let ann = cfg.data.ann.as_ref().map(|a| args.data.join(a));
+    let ds = open_dataset(cfg.data.format, &args.data, ann.as_deref())
+        .with_context(|| format!("opening the dataset in {}", args.data.display()))?;
+    let scenes = ds.iter().map(|r| r.map(scene_of)).collect::<Result<Vec<_>, _>>()?;
+    let (train, val) = pretrain::split_scenes(scenes, &cfg.data);
+    let train: Vec<&Scene> = train.iter().collect();
+    let val: Vec<&Scene> = val.iter().collect();
+    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
+    let all: Vec<&Scene> = train.iter().chain(val.iter()).copied().collect();
+    let frozen = pretrain::prepare_frozen(&cfg, &all, &cache_root, device, args.quiet).map_err(|e| anyhow::anyhow!("{e}"))?;
+    frozen.models.resolve_slots(&mut cfg.slots).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let opts = PretrainOptions { resume: args.resume, stop_at: args.stop_at, quiet: args.quiet };
+    let s = pretrain::train(&cfg, &frozen, &train, &val, &run_dir, &opts, device).map_err(|e| anyhow::anyhow!("{e}"))?;
+    println!("pretrain: {} steps, {} train / {} held-out images, run in {}", s.steps, train.len(), val.len(), args.out.display());
+    if let (Some(a), Some(b)) = (s.first, s.last) {
+        println!("  loss {:.4} → {:.4} (l_rec {:.4} → {:.4})", a.total, b.total, a.l_rec, b.l_rec);
+    }
+    if let Some(v) = s.val {
+        println!("  held-out: loss {:.4}, l_rec {:.4}, slot-usage entropy {:.3}", v.total, v.l_rec, v.usage_entropy);
+    }
+    println!("  module: {}", args.out.join("module.safetensors").display());
+    Ok(())
+}
+
+/// `$STORM_CACHE`, else `$XDG_CACHE_HOME/storm`, else `~/.cache/storm`.
+pub fn default_cache_dir() -> PathBuf {
+    if let Some(p) = std::env::var_os("STORM_CACHE") {
+        return PathBuf::from(p);
+    }
+    if let Some(p) = std::env::var_os("XDG_CACHE_HOME") {
+        return PathBuf::from(p).join("storm");
+    }
+    std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/storm")).unwrap_or_else(|| PathBuf::from(".storm-cache"))
+}
