@@ -93,20 +93,59 @@ pub fn bicubic_aa_weights(n_in: usize, n_out: usize) -> Vec<f32> {
     m.into_iter().map(|v| v as f32).collect()
 }
 
-/// Row-major `(n_out, n_in)` weights of bilinear interpolation with `align_corners=False`
-/// (`F.interpolate(mode="bilinear")`): negative source coordinates clamp to 0.
-pub fn bilinear_weights(n_in: usize, n_out: usize) -> Vec<f32> {
-    let s = n_in as f64 / n_out as f64;
-    let mut m = vec![0f64; n_out * n_in];
-    for o in 0..n_out {
-        let src = ((o as f64 + 0.5) * s - 0.5).max(0.0);
-        let i0 = (src.floor() as usize).min(n_in - 1);
-        let i1 = (i0 + 1).min(n_in - 1);
-        let t = src - i0 as f64;
-        m[o * n_in + i0] += 1.0 - t;
-        m[o * n_in + i1] += t;
+/// One output sample of torch's linear interpolation: `x[i0] · w0 + x[i1] · w1`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LinearTap {
+    pub i0: usize,
+    pub i1: usize,
+    pub w0: f32,
+    pub w1: f32,
+}
+
+/// The taps of torch's bilinear interpolation with `align_corners=False` along one axis
+/// (`F.interpolate(size=…, mode="bilinear")`), computed in f32 exactly as ATen does for f32 input
+/// (`area_pixel_compute_source_index`, `guard_index_and_lambda` and
+/// `compute_source_index_and_lambda` in `UpSample.h`): negative source coordinates clamp to 0, the
+/// second tap repeats the last pixel at the border, and equal sizes copy. Keeping the two taps
+/// separate (rather than summing them into a matrix) lets the mask metrics reproduce torch's
+/// rounding, which decides near-ties of the per-pixel argmax.
+pub fn bilinear_taps(n_in: usize, n_out: usize) -> Vec<LinearTap> {
+    assert!(n_in > 0, "bilinear_taps: empty input axis");
+    if n_in == n_out {
+        let copy = |o| LinearTap {
+            i0: o,
+            i1: o,
+            w0: 1.0,
+            w1: 0.0,
+        };
+        return (0..n_out).map(copy).collect();
     }
-    m.into_iter().map(|v| v as f32).collect()
+    let scale = n_in as f32 / n_out as f32;
+    (0..n_out)
+        .map(|o| {
+            let src = (scale * (o as f32 + 0.5) - 0.5).max(0.0);
+            let i0 = (src.floor() as usize).min(n_in - 1);
+            let w1 = (src - i0 as f32).clamp(0.0, 1.0);
+            let i1 = if i0 < n_in - 1 { i0 + 1 } else { i0 };
+            LinearTap {
+                i0,
+                i1,
+                w0: 1.0 - w1,
+                w1,
+            }
+        })
+        .collect()
+}
+
+/// Row-major `(n_out, n_in)` weights of bilinear interpolation with `align_corners=False`
+/// (`F.interpolate(mode="bilinear")`): the [`bilinear_taps`] summed into a matrix.
+pub fn bilinear_weights(n_in: usize, n_out: usize) -> Vec<f32> {
+    let mut m = vec![0f32; n_out * n_in];
+    for (o, t) in bilinear_taps(n_in, n_out).iter().enumerate() {
+        m[o * n_in + t.i0] += t.w0;
+        m[o * n_in + t.i1] += t.w1;
+    }
+    m
 }
 
 /// The resampling filter for [`resize`].
@@ -194,5 +233,22 @@ mod tests {
         let m = bilinear_weights(2, 4);
         let out: Vec<f32> = m.chunks(2).map(|r| r[1]).collect();
         assert_eq!(out, vec![0.0, 0.25, 0.75, 1.0]);
+    }
+
+    #[test]
+    fn bilinear_taps_clamp_and_copy() {
+        // 2 → 4: src = -0.25 (clamped to 0), 0.25, 0.75, 1.25; the last one sits past the final
+        // pixel, so torch repeats it (i1 = i0 = 1) with lambda 0.25.
+        let t = bilinear_taps(2, 4);
+        assert_eq!((t[0].i0, t[0].i1, t[0].w1), (0, 1, 0.0));
+        assert_eq!((t[1].i0, t[1].i1, t[1].w1), (0, 1, 0.25));
+        assert_eq!((t[3].i0, t[3].i1, t[3].w0, t[3].w1), (1, 1, 0.75, 0.25));
+        // Equal sizes copy, as torch's `output_size == input_size` branch does.
+        let same = bilinear_taps(3, 3);
+        assert!(same.iter().enumerate().all(|(o, t)| t.i0 == o && t.w0 == 1.0));
+        // Downsampling 4 → 2: src = 0.5, 2.5.
+        let d = bilinear_taps(4, 2);
+        assert_eq!((d[0].i0, d[0].i1, d[0].w1), (0, 1, 0.5));
+        assert_eq!((d[1].i0, d[1].i1, d[1].w1), (2, 3, 0.5));
     }
 }
