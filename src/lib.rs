@@ -15,5 +15,6 @@
 pub mod backbones;
 pub mod cli;
 pub mod data;
+pub mod eval;
 pub mod nn;
 pub mod util;
