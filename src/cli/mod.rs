@@ -3,6 +3,7 @@
 
 mod bench;
 mod embed_text;
+mod eval_masks;
 mod features;
 
 use clap::{Parser, Subcommand};
@@ -26,6 +27,8 @@ pub enum Command {
     Features(features::Args),
     /// CLIP text embeddings (token ids, hidden states, pooled and projected embeddings).
     EmbedText(embed_text::Args),
+    /// Object-discovery metrics (FG-ARI, mBO^i, mBO^c, CorLoc) of soft masks against GT.
+    EvalMasks(eval_masks::Args),
     /// Speed benchmarks on random-weight models at full size.
     Bench(bench::Args),
 }
@@ -39,6 +42,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Features(a) => features::run(a, &device),
         Command::EmbedText(a) => embed_text::run(a, &device),
+        Command::EvalMasks(a) => eval_masks::run(a, cli.threads),
         Command::Bench(a) => bench::run(a, &device),
     }
 }
