@@ -267,8 +267,9 @@ pub struct Upsampler {
     cols: Vec<LinearTap>,
     /// `(K, h, W)`: every input row already interpolated along the width.
     tmp: Vec<f32>,
-    /// Running maximum of one output row.
+    /// Running maximum of one output row, and its slot.
     best: Vec<f32>,
+    row_labels: Vec<u32>,
 }
 
 impl Upsampler {
@@ -309,33 +310,44 @@ impl Upsampler {
         }
         self.tmp.resize(slots * h * out_w, 0.0);
         self.best.resize(out_w, 0.0);
+        self.row_labels.resize(out_w, 0);
 
-        for (src, dst) in image.chunks_exact(w).zip(self.tmp.chunks_exact_mut(out_w)) {
+        let tmp = &mut self.tmp[..slots * h * out_w];
+        for (src, dst) in image.chunks_exact(w).zip(tmp.chunks_exact_mut(out_w)) {
             for (d, t) in dst.iter_mut().zip(&self.cols) {
                 *d = src[t.i0] * t.w0 + src[t.i1] * t.w1;
             }
         }
 
         let best = &mut self.best[..];
+        let row_lab = &mut self.row_labels[..];
         for (t, lab) in self.rows.iter().zip(labels.chunks_exact_mut(out_w)) {
             for k in 0..slots {
                 let a = &self.tmp[(k * h + t.i0) * out_w..][..out_w];
                 let b = &self.tmp[(k * h + t.i1) * out_w..][..out_w];
+                // Zipped iterators (no index bounds checks) and a 32-bit label lane next to the
+                // f32 one let the compiler turn this into SIMD compares and blends.
+                let lanes = best.iter_mut().zip(row_lab.iter_mut()).zip(a.iter().zip(b));
                 if k == 0 {
-                    for j in 0..out_w {
-                        best[j] = a[j] * t.w0 + b[j] * t.w1;
-                        lab[j] = 0;
+                    for ((m, l), (&x, &y)) in lanes {
+                        *m = x * t.w0 + y * t.w1;
+                        *l = 0;
                     }
                 } else {
-                    let kk = k as u16;
-                    for j in 0..out_w {
-                        let v = a[j] * t.w0 + b[j] * t.w1;
+                    let kk = k as u32;
+                    for ((m, l), (&x, &y)) in lanes {
+                        let v = x * t.w0 + y * t.w1;
                         // Strictly greater: on a tie the lower slot index keeps the pixel.
-                        let take = v > best[j];
-                        best[j] = if take { v } else { best[j] };
-                        lab[j] = if take { kk } else { lab[j] };
+                        let take = v > *m;
+                        // `max` rather than a select: LLVM keeps it in SIMD registers instead
+                        // of a masked scalar store; equal to the select as NaNs were rejected.
+                        *m = m.max(v);
+                        *l = if take { kk } else { *l };
                     }
                 }
+            }
+            for (o, &l) in lab.iter_mut().zip(row_lab.iter()) {
+                *o = l as u16;
             }
         }
     }
@@ -376,16 +388,38 @@ impl ImageTargets {
         self.instance.resize(hw, NO_INSTANCE);
         self.class.clear();
         self.class.resize(hw, 0);
-        for (c, mask) in gt.instances_of(b).chunks_exact(hw).enumerate() {
-            let rank = match self.class_ids.binary_search(&classes[c]) {
+        let ranks: Vec<u16> = classes
+            .iter()
+            .map(|c| match self.class_ids.binary_search(c) {
                 Ok(i) => (i + 1) as u16,
                 Err(_) => 0, // class 0: the channel takes part in the instance metrics only
+            })
+            .collect();
+        for (c, mask) in gt.instances_of(b).chunks_exact(hw).enumerate() {
+            let (rank, c) = (ranks[c], c as u16);
+            let mark = |p: usize, inst: &mut [u16], class: &mut [u16]| {
+                inst[p] = if inst[p] == NO_INSTANCE { c } else { OVERLAP };
+                class[p] = class[p].max(rank);
             };
-            let c = c as u16;
-            for ((&m, inst), cls) in mask.iter().zip(&mut self.instance).zip(&mut self.class) {
-                if m > 0 {
-                    *inst = if *inst == NO_INSTANCE { c } else { OVERLAP };
-                    *cls = (*cls).max(rank);
+            // Instance masks are mostly zero: skip them eight bytes at a time and visit only
+            // the covered pixels (a branchy per-pixel loop is cheaper than a branch-free one
+            // here, since the branch is as predictable as the mask's runs are long).
+            let words = mask.chunks_exact(8);
+            let tail = words.remainder();
+            for (w, bytes) in words.enumerate() {
+                if u64::from_ne_bytes(bytes.try_into().expect("8 bytes")) == 0 {
+                    continue;
+                }
+                for (j, &v) in bytes.iter().enumerate() {
+                    if v > 0 {
+                        mark(w * 8 + j, &mut self.instance, &mut self.class);
+                    }
+                }
+            }
+            let base = hw - tail.len();
+            for (j, &v) in tail.iter().enumerate() {
+                if v > 0 {
+                    mark(base + j, &mut self.instance, &mut self.class);
                 }
             }
         }
