@@ -555,3 +555,64 @@ fn report_json_has_the_documented_keys() {
     }
     assert_eq!(v["per_image"]["corloc"].as_array().unwrap().len(), 16);
 }
+
+#[test]
+fn eval_masks_binary_scores_binding_hits_from_selected_indices() {
+    // Two 1x4 images, K = 2, GT channels {px 0-1} and {px 2-3}, padded with an empty third.
+    // Slot 0 covers px 2-3 (GT 1), slot 1 covers px 0-1 (GT 0) in both images.
+    // Image 0 conditions slot 0 on GT 1 and slot 1 on GT 0: 2 hits of 2.
+    // Image 1 conditions slot 0 on GT 0 (a miss) and leaves slot 1 free: 0 of 1.
+    // CTRL-O pools over slots: 2 / 3.
+    use candle_core::{Device, Tensor};
+    let dev = &Device::Cpu;
+    let pred: Vec<f32> = [0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0].repeat(2);
+    let inst: Vec<u8> = [1, 1, 0, 0, 0, 0, 1, 1, 0, 0, 0, 0].repeat(2);
+    let tensors = std::collections::HashMap::from([
+        (
+            "pred_masks".to_string(),
+            Tensor::from_vec(pred, (2, 2, 1, 4), dev).unwrap(),
+        ),
+        (
+            "gt_instances".to_string(),
+            Tensor::from_vec(inst, (2, 3, 1, 4), dev).unwrap(),
+        ),
+        (
+            "gt_classes".to_string(),
+            Tensor::from_vec(vec![1i64, 2, 0, 1, 2, 0], (2, 3), dev).unwrap(),
+        ),
+        (
+            "selected_indices".to_string(),
+            Tensor::from_vec(vec![1i64, 0, 0, -1], (2, 2), dev).unwrap(),
+        ),
+    ]);
+    let dir = tmp_dir("binding");
+    let file = dir.join("both.safetensors");
+    candle_core::safetensors::save(&tensors, &file).unwrap();
+    let out = dir.join("r.json");
+    let run = storm()
+        .args(["eval-masks", "--pred"])
+        .arg(&file)
+        .arg("--gt")
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(String::from_utf8_lossy(&run.stdout).contains("Binding hits"));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert!(
+        (r["binding_hits"].as_f64().unwrap() - 2.0 / 3.0).abs() < 1e-12,
+        "{r}"
+    );
+    assert_eq!(r["per_image"]["binding_hits"][1], serde_json::json!([0, 1]));
+    // Both images are perfectly segmented.
+    assert_eq!(r["fg_ari"], 1.0);
+    assert_eq!(r["mbo_instance"], 1.0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
