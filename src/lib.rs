@@ -16,6 +16,7 @@ pub mod backbones;
 pub mod checkpoint;
 pub mod cli;
 pub mod data;
+pub mod eval;
 pub mod nn;
 pub mod pipeline;
 pub mod slots;

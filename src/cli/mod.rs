@@ -4,6 +4,7 @@
 mod bench;
 mod data;
 mod embed_text;
+mod eval_masks;
 mod features;
 mod pretrain;
 mod synth;
@@ -33,6 +34,8 @@ pub enum Command {
     Features(features::Args),
     /// CLIP text embeddings (token ids, hidden states, pooled and projected embeddings).
     EmbedText(embed_text::Args),
+    /// Object-discovery metrics (FG-ARI, mBO^i, mBO^c, CorLoc) of soft masks against GT.
+    EvalMasks(eval_masks::Args),
     /// Speed benchmarks on random-weight models at full size.
     Bench(bench::Args),
     /// Inspect datasets (COCO, VG-COCO, VOC): summary and decoded masks.
@@ -52,6 +55,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Features(a) => features::run(a, &device),
         Command::EmbedText(a) => embed_text::run(a, &device),
+        Command::EvalMasks(a) => eval_masks::run(a, cli.threads),
         Command::Bench(a) => bench::run(a, &device),
         Command::Data(a) => data::run(a),
         Command::Synth(a) => synth::run(a),
