@@ -141,13 +141,23 @@ impl FrozenModels {
 
     /// DINOv2 patch features `(B, N, F)` (last block, no final norm) of RGB images.
     pub fn dinov2_features(&self, images: &[&RgbImage], device: &Device) -> Result<Tensor> {
+        self.dinov2_features_with(&self.dinov2_pre, images, device)
+    }
+
+    /// [`Self::dinov2_features`] under another preprocessing (e.g. a squash instead of a crop).
+    pub fn dinov2_features_with(
+        &self,
+        pre: &Preprocess,
+        images: &[&RgbImage],
+        device: &Device,
+    ) -> Result<Tensor> {
         let views: Vec<(&[u8], usize, usize)> = images
             .iter()
             .map(|im| (im.data.as_slice(), im.height, im.width))
             .collect();
         Ok(self
             .dinov2
-            .patch_features(&self.dinov2_pre.apply_batch(&views, device)?)?)
+            .patch_features(&pre.apply_batch(&views, device)?)?)
     }
 
     /// Dense CLIP features `(B, N, E)` on the same crop and grid.

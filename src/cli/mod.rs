@@ -3,6 +3,7 @@
 
 mod bench;
 mod data;
+mod discover;
 mod embed_text;
 mod eval_masks;
 mod features;
@@ -44,6 +45,8 @@ pub enum Command {
     Synth(synth::Args),
     /// Stage 1: pretrain the STORM slot module on frozen features (COCO / VG-COCO).
     Pretrain(pretrain::Args),
+    /// Object discovery with a trained module: metrics JSON, a Table-I Markdown table, overlays.
+    Discover(discover::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -60,5 +63,6 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Data(a) => data::run(a),
         Command::Synth(a) => synth::run(a),
         Command::Pretrain(a) => pretrain::run(a, &device),
+        Command::Discover(a) => discover::run(a, &device),
     }
 }

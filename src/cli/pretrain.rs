@@ -6,7 +6,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::Device;
 
 use crate::checkpoint::RunDir;
-use crate::data::{Dataset, Format, ImageRecord, FREE_NAME};
+use crate::data::{Dataset, Format};
 use crate::train::pretrain::{self, DatasetFormat, PretrainConfig, PretrainOptions, Scene};
 
 #[derive(Debug, clap::Args)]
@@ -34,14 +34,11 @@ pub struct Args {
     pub quiet: bool,
 }
 
-/// The scene stage 1 trains on: the image and the nouns of its instances (VG-COCO's "other"
-/// marks an unnamed instance and is never a noun).
-pub fn scene_of(rec: ImageRecord) -> Scene {
-    let nouns = rec.names.into_iter().filter(|n| n != FREE_NAME).collect();
-    Scene { id: rec.id, image: rec.image, nouns }
-}
-
-pub fn open_dataset(format: DatasetFormat, root: &std::path::Path, ann: Option<&std::path::Path>) -> Result<Dataset> {
+pub fn open_dataset(
+    format: DatasetFormat,
+    root: &std::path::Path,
+    ann: Option<&std::path::Path>,
+) -> Result<Dataset> {
     let f = match format {
         DatasetFormat::Coco => Format::Coco,
         DatasetFormat::Vgcoco => Format::VgCoco,
@@ -54,9 +51,14 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     let mut cfg: PretrainConfig = if args.resume {
         run_dir.read_config()?
     } else {
-        let Some(path) = &args.config else { bail!("--config is required unless --resume is given") };
+        let Some(path) = &args.config else {
+            bail!("--config is required unless --resume is given")
+        };
         if run_dir.latest().is_ok() {
-            bail!("{} already holds a run; pass --resume to continue it or choose another --out", args.out.display());
+            bail!(
+                "{} already holds a run; pass --resume to continue it or choose another --out",
+                args.out.display()
+            );
         }
         crate::util::config::load_toml(path)?
     };
@@ -67,24 +69,57 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     let ann = cfg.data.ann.as_ref().map(|a| args.data.join(a));
     let ds = open_dataset(cfg.data.format, &args.data, ann.as_deref())
         .with_context(|| format!("opening the dataset in {}", args.data.display()))?;
-    let scenes = ds.iter().map(|r| r.map(scene_of)).collect::<Result<Vec<_>, _>>()?;
+    let scenes = ds.iter().collect::<Result<Vec<_>, _>>()?;
     let (train, val) = pretrain::split_scenes(scenes, &cfg.data);
     let train: Vec<&Scene> = train.iter().collect();
     let val: Vec<&Scene> = val.iter().collect();
     let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
     let all: Vec<&Scene> = train.iter().chain(val.iter()).copied().collect();
-    let frozen = pretrain::prepare_frozen(&cfg, &all, &cache_root, device, args.quiet).map_err(|e| anyhow::anyhow!("{e}"))?;
-    frozen.models.resolve_slots(&mut cfg.slots).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let opts = PretrainOptions { resume: args.resume, stop_at: args.stop_at, quiet: args.quiet };
-    let s = pretrain::train(&cfg, &frozen, &train, &val, &run_dir, &opts, device).map_err(|e| anyhow::anyhow!("{e}"))?;
-    println!("pretrain: {} steps, {} train / {} held-out images, run in {}", s.steps, train.len(), val.len(), args.out.display());
+    let frozen = pretrain::prepare_frozen(&cfg, &all, &cache_root, device, args.quiet)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    frozen
+        .models
+        .resolve_slots(&mut cfg.slots)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let opts = PretrainOptions {
+        resume: args.resume,
+        stop_at: args.stop_at,
+        quiet: args.quiet,
+    };
+    let s = pretrain::train(&cfg, &frozen, &train, &val, &run_dir, &opts, device)
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    println!(
+        "pretrain: {} steps, {} train / {} held-out images, run in {}",
+        s.steps,
+        train.len(),
+        val.len(),
+        args.out.display()
+    );
     if let (Some(a), Some(b)) = (s.first, s.last) {
-        println!("  loss {:.4} → {:.4} (l_rec {:.4} → {:.4})", a.total, b.total, a.l_rec, b.l_rec);
+        println!(
+            "  loss {:.4} → {:.4} (l_rec {:.4} → {:.4})",
+            a.total, b.total, a.l_rec, b.l_rec
+        );
     }
     if let Some(v) = s.val {
-        println!("  held-out: loss {:.4}, l_rec {:.4}, slot-usage entropy {:.3}", v.total, v.l_rec, v.usage_entropy);
+        println!(
+            "  held-out: loss {:.4}, l_rec {:.4}, slot-usage entropy {:.3}",
+            v.total, v.l_rec, v.usage_entropy
+        );
     }
-    println!("  module: {}", args.out.join("module.safetensors").display());
+    if let Some(d) = s.discovery {
+        let pct = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{:.1}", 100.0 * x));
+        println!(
+            "  held-out discovery: FG-ARI {} mBO^i {} mBO^c {}",
+            pct(d.fg_ari),
+            pct(d.mbo_instance),
+            pct(d.mbo_class)
+        );
+    }
+    println!(
+        "  module: {}",
+        args.out.join("module.safetensors").display()
+    );
     Ok(())
 }
 
@@ -96,5 +131,7 @@ pub fn default_cache_dir() -> PathBuf {
     if let Some(p) = std::env::var_os("XDG_CACHE_HOME") {
         return PathBuf::from(p).join("storm");
     }
-    std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/storm")).unwrap_or_else(|| PathBuf::from(".storm-cache"))
+    std::env::var_os("HOME")
+        .map(|h| PathBuf::from(h).join(".cache/storm"))
+        .unwrap_or_else(|| PathBuf::from(".storm-cache"))
 }

@@ -15,6 +15,7 @@
 //! masks `(B, K, N)` to `(B, K, h, w)`, wrap them in [`SoftMasks`], and feed a
 //! [`MetricAccumulator`] together with the dataset's [`GtMasks`].
 
+pub mod discovery;
 pub mod io;
 pub mod masks;
 pub mod metrics;

@@ -157,7 +157,9 @@ pub fn bilinear_weights(n_in: usize, n_out: usize) -> Vec<f32> {
 /// `floor((o + 0.5) · n_in / n_out)`, clamped. Used to resize label masks, which must not blend.
 pub fn nearest_exact_indices(n_in: usize, n_out: usize) -> Vec<usize> {
     let s = n_in as f64 / n_out as f64;
-    (0..n_out).map(|o| (((o as f64 + 0.5) * s).floor() as usize).min(n_in - 1)).collect()
+    (0..n_out)
+        .map(|o| (((o as f64 + 0.5) * s).floor() as usize).min(n_in - 1))
+        .collect()
 }
 
 /// The resampling filter for [`resize`].
@@ -265,7 +267,10 @@ mod tests {
         assert_eq!((t[3].i0, t[3].i1, t[3].w0, t[3].w1), (1, 1, 0.75, 0.25));
         // Equal sizes copy, as torch's `output_size == input_size` branch does.
         let same = bilinear_taps(3, 3);
-        assert!(same.iter().enumerate().all(|(o, t)| t.i0 == o && t.w0 == 1.0));
+        assert!(same
+            .iter()
+            .enumerate()
+            .all(|(o, t)| t.i0 == o && t.w0 == 1.0));
         // Downsampling 4 → 2: src = 0.5, 2.5.
         let d = bilinear_taps(4, 2);
         assert_eq!((d[0].i0, d[0].i1, d[0].w1), (0, 1, 0.5));

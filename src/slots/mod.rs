@@ -94,7 +94,10 @@ impl SlotsConfig {
             ));
         }
         if self.decoder_hidden.contains(&0) {
-            return Err(format!("slots.decoder_hidden must be positive widths, got {:?}", self.decoder_hidden));
+            return Err(format!(
+                "slots.decoder_hidden must be positive widths, got {:?}",
+                self.decoder_hidden
+            ));
         }
         Ok(())
     }
@@ -102,7 +105,11 @@ impl SlotsConfig {
     /// [`Self::validate`] plus the backbone widths, which a module needs.
     pub fn validate_resolved(&self) -> std::result::Result<(), String> {
         self.validate()?;
-        for (name, v) in [("feature_dim", self.feature_dim), ("num_patches", self.num_patches), ("text_dim", self.text_dim)] {
+        for (name, v) in [
+            ("feature_dim", self.feature_dim),
+            ("num_patches", self.num_patches),
+            ("text_dim", self.text_dim),
+        ] {
             if v == 0 {
                 return Err(format!("slots.{name} is 0: it must be set, or filled from the backbones before building the module"));
             }

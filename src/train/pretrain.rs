@@ -18,8 +18,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::checkpoint::{load_varmap, varmap_tensors, RunDir};
 use crate::data::feature_cache::FeatureCache;
-use crate::data::nouns_select::select_nouns;
 use crate::data::image::RgbImage;
+use crate::data::nouns_select::select_nouns;
+use crate::data::{ImageRecord, FREE_NAME};
+use crate::eval::discovery::{score_batch, DiscoveryConfig};
+use crate::eval::{MetricAccumulator, MetricSummary};
 use crate::nn::init::trainable;
 use crate::pipeline::{export_module, FrozenModels, ModelsConfig, ModuleInfo};
 use crate::slots::{LossConfig, SlotInit, SlotsConfig, StormModule};
@@ -116,14 +119,9 @@ impl PretrainConfig {
     }
 }
 
-/// One training or validation image as stage 1 consumes it.
-#[derive(Debug, Clone)]
-pub struct Scene {
-    pub id: String,
-    pub image: RgbImage,
-    /// Instance names in annotation order (duplicates kept: two cups are two nouns).
-    pub nouns: Vec<String>,
-}
+/// A training or validation image: the readers' [`ImageRecord`] (stage 1 uses the image and the
+/// instance names; validation also scores the masks).
+pub type Scene = ImageRecord;
 
 /// What `storm pretrain` was asked to do beyond the config.
 #[derive(Debug, Clone, Default)]
@@ -202,7 +200,7 @@ pub fn prepare_frozen(
 
     let mut nouns: Vec<String> = scenes
         .iter()
-        .flat_map(|s| s.nouns.iter().cloned())
+        .flat_map(|s| s.names.iter().filter(|n| *n != FREE_NAME).cloned())
         .collect();
     nouns.sort();
     nouns.dedup();
@@ -254,7 +252,7 @@ pub fn make_batch(
         let s = scenes[i];
         feats.push(frozen.feature_cache.get(&s.id, "dinov2", device)?);
         clips.push(frozen.feature_cache.get(&s.id, "clip", device)?);
-        let chosen = select_nouns(&s.nouns, k, &mut rng).names;
+        let chosen = select_nouns(&s.names, k, &mut rng).names;
         let mut rows = Vec::with_capacity(k);
         for noun in &chosen {
             rows.push(frozen.text_cache.get(noun, "embeds", device)?);
@@ -280,7 +278,10 @@ pub fn make_batch(
 fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
     use rand::seq::SliceRandom;
     let mut order: Vec<usize> = (0..n).collect();
-    order.shuffle(&mut Rng::stream(seed ^ epoch.wrapping_mul(0xD1B5_4A32_D192_ED03), "data"));
+    order.shuffle(&mut Rng::stream(
+        seed ^ epoch.wrapping_mul(0xD1B5_4A32_D192_ED03),
+        "data",
+    ));
     order
 }
 
@@ -385,6 +386,66 @@ pub fn validate_losses(
     }))
 }
 
+/// Object-discovery metrics of the module on held-out images (decoder masks, centre-crop
+/// protocol, nouns from the annotations), from the cached features.
+pub fn validate_discovery(
+    module: &StormModule,
+    frozen: &Frozen,
+    val: &[&Scene],
+    cfg: &PretrainConfig,
+    device: &Device,
+) -> Result<Option<MetricSummary>> {
+    if val.is_empty() {
+        return Ok(None);
+    }
+    let dcfg = DiscoveryConfig {
+        seed: cfg.run.seed,
+        ..DiscoveryConfig::default()
+    };
+    let mut acc = MetricAccumulator::new(dcfg.metric);
+    let mut start = 0;
+    for chunk in val.chunks(cfg.optim.batch_size) {
+        let feats = chunk
+            .iter()
+            .map(|s| frozen.feature_cache.get(&s.id, "dinov2", device))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let feats = Tensor::stack(&feats, 0)?;
+        score_batch(
+            module,
+            &frozen.models,
+            &feats,
+            chunk,
+            start,
+            &dcfg,
+            &mut acc,
+            device,
+        )?;
+        start += chunk.len();
+    }
+    Ok(Some(acc.summary()))
+}
+
+fn log_validation(
+    log: &mut MetricsLog,
+    step: u64,
+    v: &StepStats,
+    d: Option<&MetricSummary>,
+    last: bool,
+) -> Result<()> {
+    let mut j = serde_json::json!({"step": step, "val_loss": v.total, "val_l_rec": v.l_rec,
+        "val_l_sem": v.l_sem, "val_l_pen": v.l_pen, "val_usage_entropy": v.usage_entropy});
+    if let Some(d) = d {
+        j["val_fg_ari"] = serde_json::json!(d.fg_ari);
+        j["val_mbo_instance"] = serde_json::json!(d.mbo_instance);
+        j["val_mbo_class"] = serde_json::json!(d.mbo_class);
+    }
+    if last {
+        j["final"] = serde_json::json!(true);
+    }
+    log.write(&j)?;
+    Ok(())
+}
+
 /// The result of a run.
 #[derive(Debug, Clone)]
 pub struct RunSummary {
@@ -392,6 +453,8 @@ pub struct RunSummary {
     pub last: Option<StepStats>,
     pub steps: u64,
     pub val: Option<StepStats>,
+    /// Held-out object discovery at the end.
+    pub discovery: Option<MetricSummary>,
 }
 
 /// Train on `train_scenes`, validate on `val_scenes`, write everything under `run`.
@@ -491,10 +554,13 @@ pub fn train(
         if state.step % cfg.run.checkpoint_every == 0 {
             save(&state, &opt)?;
         }
-        if cfg.run.validate_every > 0 && state.step % cfg.run.validate_every == 0 {
+        if cfg.run.validate_every > 0
+            && state.step % cfg.run.validate_every == 0
+            && state.step < end
+        {
             if let Some(v) = validate_losses(&module, frozen, val_scenes, cfg, device)? {
-                log.write(&serde_json::json!({"step": state.step, "val_loss": v.total, "val_l_rec": v.l_rec,
-                    "val_l_sem": v.l_sem, "val_l_pen": v.l_pen, "val_usage_entropy": v.usage_entropy}))?;
+                let d = validate_discovery(&module, frozen, val_scenes, cfg, device)?;
+                log_validation(&mut log, state.step, &v, d.as_ref(), false)?;
             }
         }
     }
@@ -503,9 +569,9 @@ pub fn train(
         save(&state, &opt)?;
     }
     let val = validate_losses(&module, frozen, val_scenes, cfg, device)?;
+    let discovery = validate_discovery(&module, frozen, val_scenes, cfg, device)?;
     if let Some(v) = &val {
-        log.write(&serde_json::json!({"step": state.step, "val_loss": v.total, "val_l_rec": v.l_rec,
-            "val_l_sem": v.l_sem, "val_l_pen": v.l_pen, "val_usage_entropy": v.usage_entropy, "final": true}))?;
+        log_validation(&mut log, state.step, v, discovery.as_ref(), true)?;
     }
     export_module(
         &run.root,
@@ -521,6 +587,7 @@ pub fn train(
         last,
         steps: state.step,
         val,
+        discovery,
     })
 }
 

@@ -1,0 +1,379 @@
+//! Object discovery with a trained STORM module (paper §IV-A, Table I): run the module over a
+//! dataset, score its masks with the OCLF metric engine, and draw overlays.
+//!
+//! Protocol (OCLF `metrics_coco_ccrop.yaml` / `metrics_voc2012_masks_ccrop.yaml`, ocl-spec §E.4):
+//! the image is resized (short side) to the module's input size and centre-cropped; the GT
+//! masks are resized with nearest-exact so that their short side is 320 and centre-cropped to
+//! 320 × 320; the soft masks `(K, g, g)` are upsampled bilinearly to that size inside the metric.
+//! `Protocol::Full` instead squashes the image to the input size and scores at the GT's original
+//! resolution. Masks are the decoder's alpha masks by default (what DINOSAUR and CTRL-O report);
+//! the slot-attention masks are selectable. Slots are conditioned on the image's nouns where the
+//! dataset names its objects (CTRL-O's selection, seeded), unconditioned otherwise.
+
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use super::masks::{GtMasks, SoftMasks, Upsampler};
+use super::metrics::{MetricAccumulator, MetricConfig};
+use crate::backbones::preprocess::{Preprocess, Resize};
+use crate::data::image::RgbImage;
+use crate::data::nouns_select::select_nouns;
+use crate::data::{ImageRecord, Mask};
+use crate::nn::interp::{self, nearest_exact_indices, Filter};
+use crate::pipeline::{FrozenModels, Result};
+use crate::slots::{SlotInit, SlotOutput, StormModule};
+use crate::util::rng::Rng;
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MaskSource {
+    /// The decoder's alpha masks (DINOSAUR / CTRL-O reporting).
+    #[default]
+    Decoder,
+    /// The last slot-attention iteration's masks `m_k`.
+    SlotAttention,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Protocol {
+    /// Centre crops: image short side → input size + crop; GT short side → `gt_size` + crop.
+    #[default]
+    CenterCrop,
+    /// Image squashed to the input size; GT at its original resolution.
+    Full,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DiscoveryConfig {
+    pub masks: MaskSource,
+    pub protocol: Protocol,
+    /// GT side for the centre-crop protocol (OCLF: 320).
+    pub gt_size: usize,
+    /// Condition slots on the image's nouns when it has any.
+    pub condition: bool,
+    /// Seed of the noun sampling (images with more nouns than slots).
+    pub seed: u64,
+    #[serde(skip)]
+    pub metric: MetricConfig,
+}
+
+impl Default for DiscoveryConfig {
+    fn default() -> Self {
+        Self {
+            masks: MaskSource::Decoder,
+            protocol: Protocol::CenterCrop,
+            gt_size: 320,
+            condition: true,
+            seed: 0,
+            metric: MetricConfig::default(),
+        }
+    }
+}
+
+/// One image's ground truth on the evaluation grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GtImage {
+    pub height: usize,
+    pub width: usize,
+    /// `(C, H, W)` 0/1.
+    pub instances: Vec<u8>,
+    pub classes: Vec<i64>,
+    /// `(H, W)` 1 = not scored.
+    pub ignore: Vec<u8>,
+}
+
+/// Resize a label mask with nearest-exact to `(out_h, out_w)`, then keep the centred `crop`
+/// window (`crop = (h, w)`).
+fn resize_crop_mask(m: &Mask, out: (usize, usize), crop: (usize, usize)) -> Vec<u8> {
+    let rows = nearest_exact_indices(m.height, out.0);
+    let cols = nearest_exact_indices(m.width, out.1);
+    let top = (out.0 - crop.0) / 2;
+    let left = (out.1 - crop.1) / 2;
+    let mut v = Vec::with_capacity(crop.0 * crop.1);
+    for &r in &rows[top..top + crop.0] {
+        for &c in &cols[left..left + crop.1] {
+            v.push(m.data[r * m.width + c]);
+        }
+    }
+    v
+}
+
+/// The short-side resize size, as transformers and torchvision compute it.
+fn short_side(h: usize, w: usize, s: usize) -> (usize, usize) {
+    if h <= w {
+        (s, (s as f64 * w as f64 / h as f64) as usize)
+    } else {
+        ((s as f64 * h as f64 / w as f64) as usize, s)
+    }
+}
+
+/// The GT of `rec` on the protocol's grid.
+pub fn gt_image(rec: &ImageRecord, protocol: Protocol, gt_size: usize) -> GtImage {
+    let (h, w) = (rec.image.height, rec.image.width);
+    let (out, crop) = match protocol {
+        Protocol::CenterCrop => (short_side(h, w, gt_size), (gt_size, gt_size)),
+        Protocol::Full => ((h, w), (h, w)),
+    };
+    let mut instances = Vec::with_capacity(rec.masks.len() * crop.0 * crop.1);
+    for m in &rec.masks {
+        instances.extend(resize_crop_mask(m, out, crop));
+    }
+    GtImage {
+        height: crop.0,
+        width: crop.1,
+        instances,
+        classes: rec.class_ids.iter().map(|&c| c as i64).collect(),
+        ignore: resize_crop_mask(&rec.ignore, out, crop),
+    }
+}
+
+/// The module's input preprocessing under `protocol`.
+pub fn input_preprocess(
+    models: &FrozenModels,
+    protocol: Protocol,
+    image_size: usize,
+) -> Preprocess {
+    match protocol {
+        Protocol::CenterCrop => models.dinov2_pre.clone(),
+        Protocol::Full => Preprocess {
+            resize: Resize::Exact {
+                h: image_size,
+                w: image_size,
+            },
+            ..models.dinov2_pre.clone()
+        },
+    }
+}
+
+/// Slot initialisation for `records`: the nouns CTRL-O would select (seeded per image index),
+/// and the GT instance each conditioned slot is bound to (CTRL-O's `selected_indices`).
+pub fn conditioning(
+    models: &FrozenModels,
+    records: &[&ImageRecord],
+    k: usize,
+    condition: bool,
+    seed: u64,
+    first_index: usize,
+    device: &Device,
+) -> Result<(SlotInit, Vec<Vec<i64>>)> {
+    let e = models.widths().2;
+    let mut texts = Vec::with_capacity(records.len());
+    let mut mask = Vec::with_capacity(records.len() * k);
+    let mut selected = Vec::with_capacity(records.len());
+    for (i, rec) in records.iter().enumerate() {
+        let mut rng = Rng::stream(seed ^ (first_index + i) as u64, "discovery-nouns");
+        let sel = select_nouns(&rec.names, if condition { k } else { 0 }, &mut rng);
+        let mut rows = Vec::with_capacity(k);
+        if sel.num_conditioned() > 0 {
+            let names: Vec<&str> = sel.names.iter().map(String::as_str).collect();
+            let emb = models.text_embeddings(&names)?;
+            for j in 0..names.len() {
+                rows.push(emb.get(j)?);
+            }
+        }
+        for _ in rows.len()..k {
+            rows.push(Tensor::zeros(e, DType::F32, device)?);
+        }
+        texts.push(Tensor::stack(&rows, 0)?);
+        mask.extend((0..k).map(|j| (j < sel.num_conditioned()) as u8 as f32));
+        let mut s = sel.selected_indices();
+        s.resize(k, -1);
+        selected.push(s);
+    }
+    let init = SlotInit {
+        text: Tensor::stack(&texts, 0)?,
+        mask: Tensor::from_vec(mask, (records.len(), k), device)?,
+    };
+    Ok((init, selected))
+}
+
+/// The chosen masks of `out` as `(B, K, g_h, g_w)` f32 values.
+pub fn soft_masks(
+    out: &SlotOutput,
+    source: MaskSource,
+    grid: (usize, usize),
+) -> Result<(Vec<f32>, Vec<usize>)> {
+    let m = match source {
+        MaskSource::Decoder => &out.decoder_masks,
+        MaskSource::SlotAttention => &out.attn_masks,
+    };
+    let (b, k, _) = m.dims3()?;
+    Ok((
+        m.flatten_all()?.to_vec1::<f32>()?,
+        vec![b, k, grid.0, grid.1],
+    ))
+}
+
+/// Score one batch: `features` `(B, N, F)` of `records`' images (under the protocol's input
+/// preprocessing). Returns the soft masks for overlays.
+#[allow(clippy::too_many_arguments)]
+pub fn score_batch(
+    module: &StormModule,
+    models: &FrozenModels,
+    features: &Tensor,
+    records: &[&ImageRecord],
+    first_index: usize,
+    cfg: &DiscoveryConfig,
+    acc: &mut MetricAccumulator,
+    device: &Device,
+) -> Result<(Vec<f32>, Vec<usize>)> {
+    let k = module.cfg.num_slots;
+    let (init, selected) = conditioning(
+        models,
+        records,
+        k,
+        cfg.condition,
+        cfg.seed,
+        first_index,
+        device,
+    )?;
+    let mut noise = Rng::stream(cfg.seed, "discovery-noise");
+    let out = module.forward(features, &init, &mut noise)?;
+    let (data, shape) = soft_masks(&out, cfg.masks, models.grid)?;
+    let per = shape[1] * shape[2] * shape[3];
+    // GT sizes differ between images under the full protocol, so each image is its own batch;
+    // the accumulator's result does not depend on how images are batched.
+    for (i, rec) in records.iter().enumerate() {
+        let gt = gt_image(rec, cfg.protocol, cfg.gt_size);
+        let c = gt.classes.len();
+        let masks = SoftMasks::new(
+            "pred_masks",
+            &data[i * per..(i + 1) * per],
+            &[1, shape[1], shape[2], shape[3]],
+        )?;
+        let ignore_shape = [1, 1, gt.height, gt.width];
+        let g = GtMasks::new(
+            &gt.instances,
+            &[1, c, gt.height, gt.width],
+            &gt.classes,
+            &[1, c],
+            Some((&gt.ignore, &ignore_shape)),
+        )?;
+        let sel = &selected[i];
+        let g = if cfg.condition {
+            g.with_selected(sel, &[1, sel.len()])?
+        } else {
+            g
+        };
+        acc.update(&masks, &g)?;
+    }
+    Ok((data, shape))
+}
+
+const PALETTE: [[u8; 3]; 12] = [
+    [230, 25, 75],
+    [60, 180, 75],
+    [255, 225, 25],
+    [0, 130, 200],
+    [245, 130, 48],
+    [145, 30, 180],
+    [70, 240, 240],
+    [240, 50, 230],
+    [210, 245, 60],
+    [250, 190, 212],
+    [0, 128, 128],
+    [170, 110, 40],
+];
+
+/// The image (short-side resize + centre crop to `size`) beside the same image with each pixel
+/// tinted by its argmax slot.
+pub fn overlay(
+    image: &RgbImage,
+    masks: &[f32],
+    k: usize,
+    grid: (usize, usize),
+    size: usize,
+    device: &Device,
+) -> Result<RgbImage> {
+    let (rh, rw) = short_side(image.height, image.width, size);
+    let x = Tensor::from_slice(&image.data, (image.height, image.width, 3), device)?
+        .to_dtype(DType::F32)?
+        .permute((2, 0, 1))?
+        .contiguous()?;
+    let x = interp::resize(&x, rh, rw, Filter::BicubicAntialias)?;
+    let x = x
+        .narrow(1, (rh - size) / 2, size)?
+        .narrow(2, (rw - size) / 2, size)?;
+    let px: Vec<f32> = x
+        .clamp(0f32, 255f32)?
+        .permute((1, 2, 0))?
+        .flatten_all()?
+        .to_vec1()?;
+    let mut labels = vec![0u16; size * size];
+    Upsampler::new().argmax(masks, k, grid, (size, size), &mut labels);
+    let mut data = vec![0u8; size * 2 * size * 3];
+    for y in 0..size {
+        for xq in 0..size {
+            let p = y * size + xq;
+            let col = PALETTE[labels[p] as usize % PALETTE.len()];
+            for c in 0..3 {
+                let v = px[p * 3 + c];
+                data[(y * 2 * size + xq) * 3 + c] = v as u8;
+                data[(y * 2 * size + size + xq) * 3 + c] = (0.5 * v + 0.5 * col[c] as f32) as u8;
+            }
+        }
+    }
+    Ok(RgbImage {
+        width: 2 * size,
+        height: size,
+        data,
+    })
+}
+
+/// Write `overlay` PNGs as `dir/<index>-<id>.png`.
+pub fn save_overlay(dir: &Path, index: usize, id: &str, img: &RgbImage) -> Result<()> {
+    let safe: String = id
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    crate::data::image::save_png(&dir.join(format!("{index:05}-{safe}.png")), img)?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gt_center_crop_geometry() {
+        // A 4×8 image whose right half is an object: short side 2 → 2×4, crop 2×2 keeps the
+        // middle columns 1..3 of the resized mask, i.e. source columns 2 and 4.
+        let mut data = vec![0u8; 32];
+        for y in 0..4 {
+            for x in 4..8 {
+                data[y * 8 + x] = 1;
+            }
+        }
+        let rec = ImageRecord {
+            id: "a".into(),
+            image: RgbImage {
+                width: 8,
+                height: 4,
+                data: vec![0; 96],
+            },
+            masks: vec![Mask {
+                height: 4,
+                width: 8,
+                data,
+            }],
+            class_ids: vec![3],
+            names: vec!["cube".into()],
+            ignore: Mask::zeros(4, 8),
+        };
+        let gt = gt_image(&rec, Protocol::CenterCrop, 2);
+        assert_eq!((gt.height, gt.width), (2, 2));
+        assert_eq!(gt.instances, vec![0, 1, 0, 1]);
+        assert_eq!(gt.classes, vec![3]);
+        let full = gt_image(&rec, Protocol::Full, 2);
+        assert_eq!((full.height, full.width), (4, 8));
+    }
+}
