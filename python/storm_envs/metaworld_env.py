@@ -1,0 +1,130 @@
+"""One MetaWorld v3 task, driven step by step from Rust (storm::envs::metaworld).
+
+Real seeding: MetaWorld ignores `reset(seed=...)` and, once `set_task` froze a rand_vec, replays
+one initial state forever; with the rand_vec unfrozen but not "seeded" it draws from the global
+`np.random` (irreproducible). Here every reset does `env.seed(seed)` with `seeded_rand_vec`, so
+object and goal positions are a function of the seed alone (two envs, same seed: same scene).
+
+The observation is the goal-observable 39-d vector (the scripted experts need the goal slot).
+Frames come from our own renderer (render.py), raw; the Rust side orients them.
+"""
+
+import pickle
+
+import mujoco
+import numpy as np
+
+from storm_envs import render as _render
+from storm_envs import shifts as _shifts
+
+HORIZON = 500  # MetaWorld's max_path_length; a 501st step raises ValueError
+
+
+def task_names():
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    return list(ALL_V3_ENVIRONMENTS.keys())
+
+
+def _shift_rng(seed):
+    # A stream of its own, so shift parameters do not depend on how many draws MetaWorld made.
+    return np.random.default_rng([int(seed), 0x5348494654])
+
+
+class MetaWorldEnv:
+    def __init__(self, task, cameras, width, height, settings):
+        import metaworld
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+        from metaworld.policies import ENV_POLICY_MAP
+
+        if task not in ALL_V3_ENVIRONMENTS:
+            raise ValueError(f"unknown MetaWorld task {task!r}; known: {', '.join(ALL_V3_ENVIRONMENTS)}")
+        cls = ALL_V3_ENVIRONMENTS[task]
+        self.task = task
+        # render_mode=None: gymnasium's renderer is never used (see render.py for why).
+        self.env = cls(width=int(width), height=int(height))
+        data = dict(env_cls=cls, rand_vec=np.zeros(0),  # replaced at every reset (seeded_rand_vec)
+                    partially_observable=False)
+        self.env.set_task(metaworld.Task(env_name=task, data=pickle.dumps(data)))
+        self.env._freeze_rand_vec = False
+        self.env.seeded_rand_vec = True
+        self.scene = _shifts.Scene(self.env)
+        model = self.env.model
+        names = [model.camera(i).name for i in range(model.ncam)]
+        unknown = [c for c in cameras if c not in names]
+        if unknown:
+            raise ValueError(f"unknown camera(s) {unknown} for {task}; known: {', '.join(names)}")
+        self.cameras = list(cameras)
+        self.camera_ids = [names.index(c) for c in self.cameras]
+        self.orientations = [_render.orientation(c) for c in self.cameras]
+        self.width, self.height, self.settings = int(width), int(height), dict(settings)
+        self.renderer = None
+        self._make_renderer()
+        self.policy = ENV_POLICY_MAP[task]()
+        self.action_dim = int(self.env.action_space.shape[0])
+        self.last_obs = None
+        self.shift_params = {}
+
+    def _make_renderer(self):
+        if self.renderer is not None:
+            self.renderer.close()
+        if self.cameras:
+            self.renderer = _render.Renderer(self.env.model, self.width, self.height, self.settings)
+
+    def info(self):
+        m = self.env.model
+        return {
+            "task": self.task,
+            "cameras": self.cameras,
+            "orientations": self.orientations,
+            "action_dim": self.action_dim,
+            "obs_dim": int(self.env.observation_space.shape[0]),
+            "nq": int(m.nq), "nv": int(m.nv), "nmocap": int(m.nmocap),
+            "horizon": HORIZON,
+            "fps": float(self.env.metadata.get("render_fps", 80)),
+        }
+
+    def _observe(self, obs):
+        d = self.env.data
+        images = [self.renderer.render(d, c) for c in self.camera_ids] if self.renderer else []
+        sim = np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel()])
+        return images, np.ascontiguousarray(obs, dtype=np.float64), sim
+
+    def reset(self, seed, shift_kind="none", shift_level=""):
+        if shift_kind == "texture" and self.scene.ensure_textures():
+            self._make_renderer()  # the model was replaced; its GL context must follow
+        self.env.seed(int(seed))
+        self.env.reset()
+        # apply() ends with mj_forward. That matters beyond the shift: several MetaWorld tasks
+        # move bodies in reset_model (drawer, door, button box, ...) without a forward pass, so
+        # the observation reset() returns and a frame rendered from it show the previous layout.
+        # The observation is recomputed from the forwarded state (frame stack = current, as
+        # MetaWorld's reset does) so the first image, state and expert input agree.
+        self.shift_params = self.scene.apply(shift_kind, shift_level, _shift_rng(seed))
+        env = self.env
+        env._prev_obs = env._get_curr_obs_combined_no_goal().copy()
+        obs = env._get_obs()
+        self.last_obs = obs
+        return self._observe(obs)
+
+    def step(self, action):
+        obs, reward, _terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
+        self.last_obs = obs
+        images, state, sim = self._observe(obs)
+        return images, state, sim, float(reward), bool(info["success"] >= 1.0), bool(truncated)
+
+    def expert_action(self):
+        """The scripted expert's action for the current state (metaworld.policies)."""
+        return np.asarray(self.policy.get_action(self.last_obs), dtype=np.float32)
+
+    def render_only(self):
+        """Frames of the current state without stepping (for benchmarks and doctor)."""
+        return self._observe(self.last_obs)[0]
+
+    def close(self):
+        # Explicitly, before the interpreter shuts down: EGL objects freed from __del__ at
+        # finalisation print EGLError tracebacks.
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+        self.env.close()
