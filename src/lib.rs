@@ -8,6 +8,7 @@
 //! | §III-A frozen DINOv2 features `F = B(I)`, CLIP text `z_emb`, dense CLIP `F_CLIP` | [`backbones`] |
 //! | shared layers (LayerNorm with gradients, attention, resampling) | [`nn`] |
 //! | image and dataset formats | [`data`] |
+//! | §IV-B simulators (MetaWorld through embedded Python), OOD shifts, instruction nouns (§III-C) | [`envs`] |
 //!
 //! Imports point one way: `util` ← `nn`, `data` ← `backbones` ← `cli` (see the README's
 //! architecture section; `tests/layering.rs` enforces it).
@@ -15,5 +16,6 @@
 pub mod backbones;
 pub mod cli;
 pub mod data;
+pub mod envs;
 pub mod nn;
 pub mod util;

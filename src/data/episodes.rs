@@ -1,0 +1,895 @@
+//! Demonstration episodes on disk: one safetensors file per episode plus JSON metadata, laid out
+//! after LeRobot v3 (robot-ecosystem.md §4.1) so that import and export are a mapping of names.
+//!
+//! ```text
+//! ROOT/meta/info.json                     dataset schema: env, fps, render config, shift, features
+//! ROOT/meta/episodes.json                 index: one entry per episode (rebuilt from the files)
+//! ROOT/data/<task>/episode_<slot>.safetensors
+//! ```
+//!
+//! Each episode file holds, for T steps (frame t = the observation *before* action t, as in
+//! LeRobot), under LeRobot's feature names:
+//!
+//! | tensor | dtype | shape |
+//! |---|---|---|
+//! | `observation.images.<camera>` | u8 | (T, H, W, 3), upright RGB |
+//! | `observation.state` | f32 | (T, P) proprioception (MetaWorld: hand xyz + gripper) |
+//! | `observation.environment_state` | f64 | (T, S) the simulator's full observation (MetaWorld: 39-d) |
+//! | `observation.sim_state` | f64 | (T, Q) physics state for exact replay (qpos, qvel, mocap pos/quat) |
+//! | `action` | f32 | (T, A) |
+//! | `next.reward` | f32 | (T,) |
+//! | `next.success` | u8 | (T,) the simulator's success flag after action t |
+//! | `frame_index` | i64 | (T,) |
+//! | `timestamp` | f32 | (T,) seconds, `frame_index / fps` |
+//!
+//! and, in the safetensors header's `__metadata__["storm"]`, its [`EpisodeMeta`] as JSON (task,
+//! instruction, seed, shift and its drawn parameters), so every file describes itself and the
+//! index can always be rebuilt by reading headers only. Files are written atomically: a crash
+//! leaves either the whole episode or nothing.
+
+use std::collections::{BTreeMap, HashMap};
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+
+use crate::util::fs::atomic_write;
+
+pub const FORMAT: &str = "storm-episodes";
+pub const FORMAT_VERSION: u32 = 1;
+
+/// One camera image, upright RGB, row-major `(height, width, 3)`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    pub camera: String,
+    pub height: usize,
+    pub width: usize,
+    pub rgb: Vec<u8>,
+}
+
+/// Everything recorded about one instant of an episode except the action.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub images: Vec<Image>,
+    /// What the policy gets as proprioception.
+    pub proprio: Vec<f32>,
+    /// The simulator's full observation vector.
+    pub state: Vec<f64>,
+    /// Physics state (for replay and debugging; never a policy input).
+    pub sim_state: Vec<f64>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EpisodeError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Format { path: PathBuf, message: String },
+    #[error("dataset {root} was recorded with a different {field}: it has {existing}, this run has {new}; datasets never mix settings")]
+    Mismatch {
+        root: PathBuf,
+        field: String,
+        existing: String,
+        new: String,
+    },
+    #[error("episode frame {index}: {message}")]
+    Frame { index: usize, message: String },
+    #[error("{path}: {source}")]
+    Tensor {
+        path: PathBuf,
+        source: candle_core::Error,
+    },
+}
+
+/// `meta/info.json`: what every episode of the dataset shares.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DatasetInfo {
+    pub format: String,
+    pub format_version: u32,
+    /// Simulator, e.g. "metaworld".
+    pub env: String,
+    pub fps: f32,
+    /// The render recipe (envs::RenderConfig as JSON): one per dataset, never mixed.
+    pub render: serde_json::Value,
+    /// The visual shift every episode was recorded under (`none` for in-distribution).
+    pub shift: String,
+    pub cameras: Vec<String>,
+    pub features: BTreeMap<String, Feature>,
+}
+
+/// A LeRobot-style feature description.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Feature {
+    pub dtype: String,
+    /// Per-frame shape (without the leading T).
+    pub shape: Vec<usize>,
+    pub names: Vec<String>,
+}
+
+impl DatasetInfo {
+    /// Features for `cameras` at `height`×`width` and the given vector sizes.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        env: &str,
+        fps: f32,
+        render: serde_json::Value,
+        shift: &str,
+        cameras: &[String],
+        (height, width): (usize, usize),
+        proprio_dim: usize,
+        state_dim: usize,
+        sim_state_dim: usize,
+        action_dim: usize,
+    ) -> Self {
+        let mut features = BTreeMap::new();
+        let f = |dtype: &str, shape: Vec<usize>, names: &[&str]| Feature {
+            dtype: dtype.into(),
+            shape,
+            names: names.iter().map(|s| s.to_string()).collect(),
+        };
+        for c in cameras {
+            features.insert(
+                format!("observation.images.{c}"),
+                f(
+                    "image",
+                    vec![height, width, 3],
+                    &["height", "width", "channel"],
+                ),
+            );
+        }
+        features.insert(
+            "observation.state".into(),
+            f("float32", vec![proprio_dim], &[]),
+        );
+        features.insert(
+            "observation.environment_state".into(),
+            f("float64", vec![state_dim], &[]),
+        );
+        features.insert(
+            "observation.sim_state".into(),
+            f("float64", vec![sim_state_dim], &[]),
+        );
+        features.insert("action".into(), f("float32", vec![action_dim], &[]));
+        features.insert("next.reward".into(), f("float32", vec![1], &[]));
+        features.insert("next.success".into(), f("bool", vec![1], &[]));
+        features.insert("frame_index".into(), f("int64", vec![1], &[]));
+        features.insert("timestamp".into(), f("float32", vec![1], &[]));
+        Self {
+            format: FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            env: env.into(),
+            fps,
+            render,
+            shift: shift.into(),
+            cameras: cameras.to_vec(),
+            features,
+        }
+    }
+}
+
+/// Per-episode metadata, stored in the episode file and collected in `meta/episodes.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeMeta {
+    pub task: String,
+    pub instruction: String,
+    /// Position of this demonstration among the task's requested ones (0..episodes).
+    pub slot: usize,
+    /// The seed that produced it (with the shift, it determines the episode).
+    pub seed: u64,
+    /// Seeds tried before it whose expert runs failed and were discarded.
+    pub failed_seeds: Vec<u64>,
+    pub shift: String,
+    /// Parameters the shift drew from its seeded RNG (lighting values, textures, objects).
+    pub shift_params: serde_json::Value,
+    pub length: usize,
+    /// First step whose `next.success` is 1, if any.
+    pub success_step: Option<usize>,
+    /// How the actions were produced, e.g. "metaworld.policies.SawyerPickPlaceV3Policy".
+    pub policy: String,
+}
+
+/// Frames of one episode, accumulated in memory until it is known to be worth keeping.
+#[derive(Debug, Default)]
+pub struct EpisodeBuffer {
+    cameras: Vec<String>,
+    image_hw: Option<(usize, usize)>,
+    images: Vec<Vec<u8>>,
+    proprio: Vec<f32>,
+    state: Vec<f64>,
+    sim_state: Vec<f64>,
+    actions: Vec<f32>,
+    rewards: Vec<f32>,
+    success: Vec<u8>,
+    dims: Option<[usize; 4]>,
+    len: usize,
+}
+
+impl EpisodeBuffer {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn first_success(&self) -> Option<usize> {
+        self.success.iter().position(|&s| s != 0)
+    }
+
+    /// Append frame t: the observation, the action taken in it, and what followed.
+    pub fn push(
+        &mut self,
+        frame: &Frame,
+        action: &[f32],
+        reward: f32,
+        success: bool,
+    ) -> Result<(), EpisodeError> {
+        let index = self.len;
+        let err = |message: String| EpisodeError::Frame { index, message };
+        let dims = [
+            frame.proprio.len(),
+            frame.state.len(),
+            frame.sim_state.len(),
+            action.len(),
+        ];
+        match self.dims {
+            None => {
+                self.dims = Some(dims);
+                self.cameras = frame.images.iter().map(|i| i.camera.clone()).collect();
+                self.images = vec![Vec::new(); frame.images.len()];
+                self.image_hw = frame.images.first().map(|i| (i.height, i.width));
+            }
+            Some(d) if d != dims => {
+                return Err(err(format!("vector sizes {dims:?}, earlier frames {d:?}")))
+            }
+            Some(_) => {}
+        }
+        let names: Vec<&str> = frame.images.iter().map(|i| i.camera.as_str()).collect();
+        if names != self.cameras.iter().map(String::as_str).collect::<Vec<_>>() {
+            return Err(err(format!(
+                "cameras {names:?}, earlier frames {:?}",
+                self.cameras
+            )));
+        }
+        for (buf, img) in self.images.iter_mut().zip(&frame.images) {
+            if Some((img.height, img.width)) != self.image_hw
+                || img.rgb.len() != img.height * img.width * 3
+            {
+                return Err(err(format!(
+                    "image {}x{} ({} bytes) of camera {}",
+                    img.height,
+                    img.width,
+                    img.rgb.len(),
+                    img.camera
+                )));
+            }
+            buf.extend_from_slice(&img.rgb);
+        }
+        self.proprio.extend_from_slice(&frame.proprio);
+        self.state.extend_from_slice(&frame.state);
+        self.sim_state.extend_from_slice(&frame.sim_state);
+        self.actions.extend_from_slice(action);
+        self.rewards.push(reward);
+        self.success.push(success as u8);
+        self.len += 1;
+        Ok(())
+    }
+}
+
+/// A borrowed byte view in safetensors' terms (avoids building candle tensors to write).
+struct Raw<'a> {
+    dtype: safetensors::Dtype,
+    shape: Vec<usize>,
+    data: std::borrow::Cow<'a, [u8]>,
+}
+
+impl safetensors::View for Raw<'_> {
+    fn dtype(&self) -> safetensors::Dtype {
+        self.dtype
+    }
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        std::borrow::Cow::Borrowed(&self.data)
+    }
+    fn data_len(&self) -> usize {
+        self.data.len()
+    }
+}
+
+fn le_bytes<T: Copy, const N: usize>(v: &[T], to: impl Fn(T) -> [u8; N]) -> Vec<u8> {
+    v.iter().flat_map(|&x| to(x)).collect()
+}
+
+/// Writes episodes into a dataset folder; see the module doc for the layout.
+pub struct EpisodeWriter {
+    root: PathBuf,
+    info: DatasetInfo,
+}
+
+impl EpisodeWriter {
+    /// Create the dataset, or reopen it to add episodes (resume). Reopening checks that `info`
+    /// equals the stored one: one render recipe, one shift, one camera set per dataset.
+    pub fn create_or_open(root: &Path, info: DatasetInfo) -> Result<Self, EpisodeError> {
+        let path = root.join("meta/info.json");
+        if path.exists() {
+            let existing: DatasetInfo = read_json(&path)?;
+            for (field, a, b) in [
+                ("env", json(&existing.env), json(&info.env)),
+                ("render config", json(&existing.render), json(&info.render)),
+                ("shift", json(&existing.shift), json(&info.shift)),
+                ("cameras", json(&existing.cameras), json(&info.cameras)),
+                ("features", json(&existing.features), json(&info.features)),
+                (
+                    "format",
+                    json(&existing.format_version),
+                    json(&info.format_version),
+                ),
+            ] {
+                if a != b {
+                    return Err(EpisodeError::Mismatch {
+                        root: root.to_path_buf(),
+                        field: field.into(),
+                        existing: a,
+                        new: b,
+                    });
+                }
+            }
+        } else {
+            write_json(&path, &info)?;
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+            info,
+        })
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The file of `task`'s demonstration `slot` (whether or not it exists yet).
+    pub fn episode_path(&self, task: &str, slot: usize) -> PathBuf {
+        episode_path(&self.root, task, slot)
+    }
+
+    pub fn exists(&self, task: &str, slot: usize) -> bool {
+        self.episode_path(task, slot).is_file()
+    }
+
+    /// Write one episode atomically. `meta.length` and `meta.success_step` are filled in here.
+    pub fn write(
+        &self,
+        buffer: &EpisodeBuffer,
+        mut meta: EpisodeMeta,
+    ) -> Result<PathBuf, EpisodeError> {
+        let path = self.episode_path(&meta.task, meta.slot);
+        let t = buffer.len;
+        if t == 0 {
+            return Err(EpisodeError::Format {
+                path,
+                message: "refusing to write an empty episode".into(),
+            });
+        }
+        let [p, s, q, a] = buffer.dims.expect("non-empty buffer has dims");
+        if buffer.cameras != self.info.cameras {
+            return Err(EpisodeError::Format {
+                path,
+                message: format!(
+                    "cameras {:?}, dataset has {:?}",
+                    buffer.cameras, self.info.cameras
+                ),
+            });
+        }
+        meta.length = t;
+        meta.success_step = buffer.first_success();
+        let fps = self.info.fps;
+        let frame_index: Vec<i64> = (0..t as i64).collect();
+        let timestamp: Vec<f32> = (0..t).map(|i| i as f32 / fps).collect();
+        use safetensors::Dtype;
+        let mut tensors: Vec<(String, Raw)> = Vec::new();
+        let (h, w) = buffer.image_hw.unwrap_or((0, 0));
+        for (cam, data) in buffer.cameras.iter().zip(&buffer.images) {
+            tensors.push((
+                format!("observation.images.{cam}"),
+                Raw {
+                    dtype: Dtype::U8,
+                    shape: vec![t, h, w, 3],
+                    data: data.as_slice().into(),
+                },
+            ));
+        }
+        let mut add = |name: &str, dtype, shape: Vec<usize>, data: Vec<u8>| {
+            tensors.push((
+                name.to_string(),
+                Raw {
+                    dtype,
+                    shape,
+                    data: data.into(),
+                },
+            ));
+        };
+        add(
+            "observation.state",
+            Dtype::F32,
+            vec![t, p],
+            le_bytes(&buffer.proprio, f32::to_le_bytes),
+        );
+        add(
+            "observation.environment_state",
+            Dtype::F64,
+            vec![t, s],
+            le_bytes(&buffer.state, f64::to_le_bytes),
+        );
+        add(
+            "observation.sim_state",
+            Dtype::F64,
+            vec![t, q],
+            le_bytes(&buffer.sim_state, f64::to_le_bytes),
+        );
+        add(
+            "action",
+            Dtype::F32,
+            vec![t, a],
+            le_bytes(&buffer.actions, f32::to_le_bytes),
+        );
+        add(
+            "next.reward",
+            Dtype::F32,
+            vec![t],
+            le_bytes(&buffer.rewards, f32::to_le_bytes),
+        );
+        add("next.success", Dtype::U8, vec![t], buffer.success.clone());
+        add(
+            "frame_index",
+            Dtype::I64,
+            vec![t],
+            le_bytes(&frame_index, i64::to_le_bytes),
+        );
+        add(
+            "timestamp",
+            Dtype::F32,
+            vec![t],
+            le_bytes(&timestamp, f32::to_le_bytes),
+        );
+        let header = HashMap::from([(
+            "storm".to_string(),
+            serde_json::to_string(&meta).expect("meta serialises"),
+        )]);
+        let bytes = safetensors::tensor::serialize(tensors, Some(header)).map_err(|e| {
+            EpisodeError::Format {
+                path: path.clone(),
+                message: e.to_string(),
+            }
+        })?;
+        atomic_write(&path, &bytes).map_err(|source| EpisodeError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        Ok(path)
+    }
+
+    /// Delete temporaries (`.episode_*.tmp-PID`) left by writers that were killed mid-write:
+    /// those whose process no longer exists. Returns how many were removed.
+    pub fn remove_stale_temporaries(&self) -> Result<usize, EpisodeError> {
+        let data = self.root.join("data");
+        let mut removed = 0;
+        let Ok(tasks) = std::fs::read_dir(&data) else {
+            return Ok(0);
+        };
+        for task in tasks.flatten() {
+            let Ok(files) = std::fs::read_dir(task.path()) else {
+                continue;
+            };
+            for f in files.flatten() {
+                let name = f.file_name().to_string_lossy().into_owned();
+                let Some(pid) = name
+                    .strip_prefix(".episode_")
+                    .and_then(|r| r.rsplit_once(".tmp-"))
+                    .map(|(_, p)| p.to_string())
+                else {
+                    continue;
+                };
+                // A live writer (another worker) still owns its temporary.
+                if pid.parse::<u32>().is_ok() && !Path::new("/proc").join(&pid).exists() {
+                    std::fs::remove_file(f.path()).map_err(|source| EpisodeError::Io {
+                        path: f.path(),
+                        source,
+                    })?;
+                    removed += 1;
+                }
+            }
+        }
+        Ok(removed)
+    }
+
+    /// Rebuild `meta/episodes.json` from the episode files' headers; returns the entry count.
+    pub fn write_index(&self) -> Result<usize, EpisodeError> {
+        let entries = scan(&self.root)?;
+        write_json(&self.root.join("meta/episodes.json"), &entries)?;
+        Ok(entries.len())
+    }
+}
+
+/// One row of `meta/episodes.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IndexEntry {
+    pub episode_index: usize,
+    /// Relative to the dataset root.
+    pub file: String,
+    pub bytes: u64,
+    #[serde(flatten)]
+    pub meta: EpisodeMeta,
+}
+
+fn episode_path(root: &Path, task: &str, slot: usize) -> PathBuf {
+    root.join("data")
+        .join(task)
+        .join(format!("episode_{slot:06}.safetensors"))
+}
+
+fn json<T: Serialize>(v: &T) -> String {
+    serde_json::to_string(v).expect("serialisable")
+}
+
+fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, EpisodeError> {
+    let text = std::fs::read_to_string(path).map_err(|source| EpisodeError::Io {
+        path: path.into(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|e| EpisodeError::Format {
+        path: path.into(),
+        message: e.to_string(),
+    })
+}
+
+fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), EpisodeError> {
+    let text = serde_json::to_string_pretty(v).expect("serialisable");
+    atomic_write(path, text.as_bytes()).map_err(|source| EpisodeError::Io {
+        path: path.into(),
+        source,
+    })
+}
+
+/// The `storm` metadata of an episode file, read from its header alone.
+pub fn read_episode_meta(path: &Path) -> Result<EpisodeMeta, EpisodeError> {
+    let fmt = |message: String| EpisodeError::Format {
+        path: path.into(),
+        message,
+    };
+    let io = |source| EpisodeError::Io {
+        path: path.into(),
+        source,
+    };
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let mut n = [0u8; 8];
+    f.read_exact(&mut n).map_err(io)?;
+    let n = u64::from_le_bytes(n);
+    if n > 100_000_000 {
+        return Err(fmt(format!("header of {n} bytes: not a safetensors file")));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header).map_err(io)?;
+    let header: serde_json::Value =
+        serde_json::from_slice(&header).map_err(|e| fmt(e.to_string()))?;
+    let meta = header
+        .get("__metadata__")
+        .and_then(|m| m.get("storm"))
+        .and_then(|m| m.as_str())
+        .ok_or_else(|| fmt("no storm metadata in the safetensors header".into()))?;
+    serde_json::from_str(meta).map_err(|e| fmt(format!("storm metadata: {e}")))
+}
+
+/// Every complete episode file under `root/data`, ordered by task then slot. Temporary files of
+/// interrupted writes (`.name.tmp-PID`) are not episodes and are skipped.
+fn scan(root: &Path) -> Result<Vec<IndexEntry>, EpisodeError> {
+    let data = root.join("data");
+    let mut files = Vec::new();
+    if data.is_dir() {
+        for task in std::fs::read_dir(&data).map_err(|source| EpisodeError::Io {
+            path: data.clone(),
+            source,
+        })? {
+            let task = task
+                .map_err(|source| EpisodeError::Io {
+                    path: data.clone(),
+                    source,
+                })?
+                .path();
+            if !task.is_dir() {
+                continue;
+            }
+            for f in std::fs::read_dir(&task).map_err(|source| EpisodeError::Io {
+                path: task.clone(),
+                source,
+            })? {
+                let f = f
+                    .map_err(|source| EpisodeError::Io {
+                        path: task.clone(),
+                        source,
+                    })?
+                    .path();
+                let name = f
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                if name.starts_with("episode_") && name.ends_with(".safetensors") {
+                    files.push(f);
+                }
+            }
+        }
+    }
+    let mut entries = Vec::new();
+    for f in files {
+        let meta = read_episode_meta(&f)?;
+        let bytes = f.metadata().map(|m| m.len()).unwrap_or(0);
+        let file = f
+            .strip_prefix(root)
+            .unwrap_or(&f)
+            .to_string_lossy()
+            .into_owned();
+        entries.push(IndexEntry {
+            episode_index: 0,
+            file,
+            bytes,
+            meta,
+        });
+    }
+    entries.sort_by(|a, b| (&a.meta.task, a.meta.slot).cmp(&(&b.meta.task, b.meta.slot)));
+    for (i, e) in entries.iter_mut().enumerate() {
+        e.episode_index = i;
+    }
+    Ok(entries)
+}
+
+/// One loaded episode: its metadata and its tensors (names as in the module doc).
+#[derive(Debug)]
+pub struct Episode {
+    pub meta: EpisodeMeta,
+    pub tensors: HashMap<String, Tensor>,
+}
+
+impl Episode {
+    pub fn tensor(&self, name: &str) -> Result<&Tensor, EpisodeError> {
+        self.tensors.get(name).ok_or_else(|| EpisodeError::Format {
+            path: PathBuf::from(&self.meta.task),
+            message: format!("episode has no tensor `{name}`"),
+        })
+    }
+    /// `(T, H, W, 3)` u8 frames of `camera`.
+    pub fn images(&self, camera: &str) -> Result<&Tensor, EpisodeError> {
+        self.tensor(&format!("observation.images.{camera}"))
+    }
+    pub fn actions(&self) -> Result<&Tensor, EpisodeError> {
+        self.tensor("action")
+    }
+    pub fn proprio(&self) -> Result<&Tensor, EpisodeError> {
+        self.tensor("observation.state")
+    }
+}
+
+/// Read access to a dataset folder.
+pub struct EpisodeStore {
+    root: PathBuf,
+    pub info: DatasetInfo,
+    pub entries: Vec<IndexEntry>,
+}
+
+impl EpisodeStore {
+    /// Open `root`; the index is read from `meta/episodes.json` when it lists every episode file,
+    /// and rebuilt from the files' headers otherwise (an interrupted collection).
+    pub fn open(root: &Path) -> Result<Self, EpisodeError> {
+        let info: DatasetInfo = read_json(&root.join("meta/info.json"))?;
+        if info.format != FORMAT {
+            return Err(EpisodeError::Format {
+                path: root.join("meta/info.json"),
+                message: format!("format `{}`, expected `{FORMAT}`", info.format),
+            });
+        }
+        let index = root.join("meta/episodes.json");
+        let on_disk = scan(root)?;
+        let entries = match index
+            .is_file()
+            .then(|| read_json::<Vec<IndexEntry>>(&index))
+            .transpose()?
+        {
+            Some(listed) if listed == on_disk => listed,
+            _ => on_disk,
+        };
+        Ok(Self {
+            root: root.to_path_buf(),
+            info,
+            entries,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Load episode `i` (index order) onto the CPU.
+    pub fn load(&self, i: usize) -> Result<Episode, EpisodeError> {
+        let e = self.entries.get(i).ok_or_else(|| EpisodeError::Format {
+            path: self.root.clone(),
+            message: format!("episode {i} of {}", self.entries.len()),
+        })?;
+        let path = self.root.join(&e.file);
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|source| {
+            EpisodeError::Tensor {
+                path: path.clone(),
+                source,
+            }
+        })?;
+        Ok(Episode {
+            meta: e.meta.clone(),
+            tensors,
+        })
+    }
+}
+
+/// A human-readable summary of a dataset folder (`storm data inspect --format episodes`).
+pub fn summarize(root: &Path) -> Result<String, EpisodeError> {
+    use std::fmt::Write;
+    let store = EpisodeStore::open(root)?;
+    let info = &store.info;
+    let mut out = String::new();
+    let total_frames: usize = store.entries.iter().map(|e| e.meta.length).sum();
+    let bytes: u64 = store.entries.iter().map(|e| e.bytes).sum();
+    let _ = writeln!(out, "dataset   {}", root.display());
+    let _ = writeln!(
+        out,
+        "format    {} v{}, env {}, {} fps",
+        info.format, info.format_version, info.env, info.fps
+    );
+    let _ = writeln!(out, "shift     {}", info.shift);
+    let _ = writeln!(out, "render    {}", info.render);
+    let _ = writeln!(out, "features");
+    for (name, f) in &info.features {
+        let _ = writeln!(out, "  {name:<32} {:<8} {:?}", f.dtype, f.shape);
+    }
+    let _ = writeln!(
+        out,
+        "episodes  {} ({} frames, {:.1} MB)",
+        store.len(),
+        total_frames,
+        bytes as f64 / 1e6
+    );
+    let mut by_task: BTreeMap<&str, Vec<&IndexEntry>> = BTreeMap::new();
+    for e in &store.entries {
+        by_task.entry(&e.meta.task).or_default().push(e);
+    }
+    let _ = writeln!(out, "| task | episodes | length mean (min-max) | success step mean | failed seeds | instruction |");
+    let _ = writeln!(out, "|---|---|---|---|---|---|");
+    for (task, es) in by_task {
+        let lens: Vec<usize> = es.iter().map(|e| e.meta.length).collect();
+        let mean = lens.iter().sum::<usize>() as f64 / lens.len() as f64;
+        let succ: Vec<usize> = es.iter().filter_map(|e| e.meta.success_step).collect();
+        let succ_mean = if succ.is_empty() {
+            f64::NAN
+        } else {
+            succ.iter().sum::<usize>() as f64 / succ.len() as f64
+        };
+        let failed: usize = es.iter().map(|e| e.meta.failed_seeds.len()).sum();
+        let _ = writeln!(
+            out,
+            "| {task} | {} | {mean:.1} ({}-{}) | {succ_mean:.1} | {failed} | {} |",
+            es.len(),
+            lens.iter().min().unwrap_or(&0),
+            lens.iter().max().unwrap_or(&0),
+            es[0].meta.instruction
+        );
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(t: usize) -> Frame {
+        Frame {
+            images: vec![Image {
+                camera: "cam".into(),
+                height: 2,
+                width: 3,
+                rgb: vec![t as u8; 18],
+            }],
+            proprio: vec![t as f32; 4],
+            state: vec![t as f64; 5],
+            sim_state: vec![0.5; 2],
+        }
+    }
+
+    fn info() -> DatasetInfo {
+        DatasetInfo::new(
+            "test",
+            80.0,
+            serde_json::json!({"r": 1}),
+            "none",
+            &["cam".into()],
+            (2, 3),
+            4,
+            5,
+            2,
+            4,
+        )
+    }
+
+    fn meta(slot: usize) -> EpisodeMeta {
+        EpisodeMeta {
+            task: "t".into(),
+            instruction: "do it".into(),
+            slot,
+            seed: 7,
+            failed_seeds: vec![],
+            shift: "none".into(),
+            shift_params: serde_json::json!({}),
+            length: 0,
+            success_step: None,
+            policy: "test".into(),
+        }
+    }
+
+    #[test]
+    fn episodes_round_trip_and_reject_mixed_settings() {
+        let root = std::env::temp_dir().join(format!("storm-episodes-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let w = EpisodeWriter::create_or_open(&root, info()).unwrap();
+        let mut b = EpisodeBuffer::new();
+        for t in 0..3 {
+            b.push(&frame(t), &[t as f32, 0.0, 0.0, 1.0], 0.5, t == 2)
+                .unwrap();
+        }
+        assert!(b
+            .push(
+                &Frame {
+                    proprio: vec![0.0; 3],
+                    ..frame(3)
+                },
+                &[0.0; 4],
+                0.0,
+                false
+            )
+            .is_err());
+        w.write(&b, meta(1)).unwrap();
+        assert_eq!(w.write_index().unwrap(), 1);
+        let s = EpisodeStore::open(&root).unwrap();
+        let ep = s.load(0).unwrap();
+        assert_eq!(ep.meta.length, 3);
+        assert_eq!(ep.meta.success_step, Some(2));
+        assert_eq!(ep.images("cam").unwrap().dims(), &[3, 2, 3, 3]);
+        let imgs: Vec<u8> = ep
+            .images("cam")
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(&imgs[18..36], &[1u8; 18]);
+        let a: Vec<Vec<f32>> = ep.actions().unwrap().to_vec2().unwrap();
+        assert_eq!(a[2], [2.0, 0.0, 0.0, 1.0]);
+        let mut other = info();
+        other.shift = "texture".into();
+        let e = EpisodeWriter::create_or_open(&root, other)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("shift"), "{e}");
+        assert!(summarize(&root).unwrap().contains("| t | 1 | 3.0 (3-3)"));
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+}

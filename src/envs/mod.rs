@@ -1,0 +1,118 @@
+//! Level 2: simulators behind one [`Env`] trait (paper §IV-B: 50 demonstrations per task, 50
+//! rollouts per task, in distribution and under visual shifts).
+//!
+//! The simulators are Python (MuJoCo); [`python`] embeds CPython through pyo3 and is the only
+//! file in the crate that touches it. The Python side lives in `python/storm_envs/` and is
+//! compiled into the binary, so the two always match.
+//!
+//! | file | owns |
+//! |---|---|
+//! | [`python`] | interpreter start-up (venv, `MUJOCO_GL` first), embedded modules, PyErr → [`EnvError`] |
+//! | [`render`] | [`RenderConfig`] (camera, size, shadow/MSAA recipe), the orientation copy |
+//! | [`shifts`] | [`Shift`]: lighting / texture / distractors levels, parsed and recorded |
+//! | [`metaworld`] | the MetaWorld v3 [`Env`] with real seeding, latched success, scripted expert |
+//! | [`nouns`] | spaCy nouns of an instruction + "robot arm" |
+//! | [`hdf5`] | LIBERO / robomimic HDF5 demonstrations → our episode format |
+
+pub mod hdf5;
+pub mod metaworld;
+pub mod nouns;
+pub mod python;
+pub mod render;
+pub mod shifts;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+pub use crate::data::episodes::{Frame, Image};
+pub use metaworld::{MetaWorld, MetaWorldConfig};
+pub use render::{Orientation, RenderConfig};
+pub use shifts::Shift;
+
+/// What the policy sees at one step: camera images, proprioception (and the full state, for
+/// the record), plus the task instruction.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    pub frame: Frame,
+    pub instruction: Arc<str>,
+}
+
+/// The result of one [`Env::step`].
+#[derive(Debug, Clone)]
+pub struct Step {
+    /// The observation after the action.
+    pub observation: Observation,
+    pub reward: f32,
+    /// Latched: true from the first step at which the task was solved to the end of the episode.
+    pub success: bool,
+    /// The simulator's success flag at this step alone (MetaWorld's `info["success"]`).
+    pub success_now: bool,
+    /// The horizon is reached; the next call must be [`Env::reset`].
+    pub done: bool,
+}
+
+/// Which episode to play: everything that determines its initial state and its scene.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EpisodeSpec {
+    pub seed: u64,
+    pub shift: Shift,
+}
+
+pub trait Env {
+    /// Start an episode; the same spec always gives the same initial state and scene.
+    fn reset(&mut self, spec: &EpisodeSpec) -> Result<Observation, EnvError>;
+    /// Apply one action (length [`Env::action_dim`]).
+    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
+    fn instruction(&self) -> &str;
+    fn action_dim(&self) -> usize;
+    /// Free the simulator and its GL context now, rather than at interpreter shutdown.
+    fn close(&mut self);
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EnvError {
+    #[error(
+        "no Python environment found (tried {}); run scripts/setup-python.sh, or pass --python-venv DIR / set STORM_VENV",
+        .tried.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+    )]
+    NoVenv { tried: Vec<PathBuf> },
+    #[error("Python environment {path}: {reason}")]
+    BadVenv { path: PathBuf, reason: String },
+    #[error("{context}{}: Python raised {message}\n{traceback}", task_suffix(.task))]
+    Python {
+        context: String,
+        task: Option<String>,
+        message: String,
+        traceback: String,
+    },
+    #[error("unknown {env} task `{task}`; known tasks: {}", .known.join(", "))]
+    UnknownTask {
+        env: &'static str,
+        task: String,
+        known: Vec<String>,
+    },
+    #[error("task {task}: action has {got} values, expected {expected}")]
+    ActionSize {
+        task: String,
+        expected: usize,
+        got: usize,
+    },
+    #[error("task {task}: {message}")]
+    Usage { task: String, message: String },
+    #[error("invalid {what} `{value}`: {message}")]
+    Invalid {
+        what: &'static str,
+        value: String,
+        message: String,
+    },
+    #[error("{path}: {message}")]
+    Config { path: PathBuf, message: String },
+    #[error(transparent)]
+    Episodes(#[from] crate::data::episodes::EpisodeError),
+}
+
+fn task_suffix(task: &Option<String>) -> String {
+    task.as_ref()
+        .map(|t| format!(" (task {t})"))
+        .unwrap_or_default()
+}
