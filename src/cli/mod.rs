@@ -2,8 +2,11 @@
 //! and writes its outputs atomically. The only users of clap and anyhow.
 
 mod bench;
+mod collect;
+mod doctor;
 mod embed_text;
 mod features;
+mod nouns;
 
 use clap::{Parser, Subcommand};
 
@@ -16,6 +19,10 @@ pub struct Cli {
     /// CPU threads for candle's kernels (default: all cores).
     #[arg(long, global = true)]
     pub threads: Option<usize>,
+    /// Python venv for the simulators (default: $STORM_VENV, else ./.venv); made by
+    /// scripts/setup-python.sh.
+    #[arg(long, global = true)]
+    pub python_venv: Option<std::path::PathBuf>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -28,6 +35,12 @@ pub enum Command {
     EmbedText(embed_text::Args),
     /// Speed benchmarks on random-weight models at full size.
     Bench(bench::Args),
+    /// Scripted-expert demonstrations (MetaWorld) into an episode dataset.
+    Collect(collect::Args),
+    /// Nouns of an instruction (spaCy) plus "robot arm", one per line.
+    Nouns(nouns::Args),
+    /// Check the simulator stack: venv, versions, a headless render.
+    Doctor(doctor::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -40,5 +53,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Features(a) => features::run(a, &device),
         Command::EmbedText(a) => embed_text::run(a, &device),
         Command::Bench(a) => bench::run(a, &device),
+        Command::Collect(a) => collect::run(a, cli.python_venv.as_deref()),
+        Command::Nouns(a) => nouns::run(a, cli.python_venv.as_deref()),
+        Command::Doctor(a) => doctor::run(a, cli.python_venv.as_deref()),
     }
 }

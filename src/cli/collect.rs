@@ -1,0 +1,343 @@
+//! `storm collect`: scripted-expert demonstrations into an episode dataset (data::episodes).
+//!
+//! Demonstration `slot` k of a task is played from seed `seed_base + 1000·k + attempt`, attempt
+//! 0, 1, … until the expert succeeds (at most `--max-attempts`); failed runs are discarded and
+//! their seeds recorded. Slots are independent, so a rerun skips the slots already on disk
+//! (resume), and `--workers N` runs N processes of this binary that take every N-th slot, each
+//! with its own interpreter and GL context (a GL context does not survive a fork, and two
+//! threads would serialise on the GIL anyway). An episode stops at the first success.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, bail, Context, Result};
+
+use crate::data::episodes::{DatasetInfo, EpisodeBuffer, EpisodeMeta, EpisodeWriter};
+use crate::envs::metaworld::{self, FPS, PROPRIO_DIM};
+use crate::envs::render::RenderPreset;
+use crate::envs::{python, Env, EpisodeSpec, MetaWorld, MetaWorldConfig, RenderConfig, Shift};
+
+/// MetaWorld's observation and action sizes (checked against each env at creation).
+const STATE_DIM: usize = 39;
+const ACTION_DIM: usize = 4;
+/// Seeds of one slot's attempts stay within a block of this size.
+const SEED_STRIDE: u64 = 1000;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// Simulator (only `metaworld` is available).
+    #[arg(long, default_value = "metaworld")]
+    pub env: String,
+    /// Comma-separated task names, e.g. `pick-place-v3,drawer-open-v3`.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub tasks: Vec<String>,
+    /// Successful demonstrations per task.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Dataset folder (created, or extended when it exists with the same settings).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Visual shift: none, lighting:dark|bright|coloured|side, texture, distractors:easy|medium|hard.
+    #[arg(long, default_value = "none")]
+    pub shift: Shift,
+    /// Comma-separated camera names (MetaWorld: topview, corner, corner2, corner3, corner4,
+    /// behindGripper, gripperPOV).
+    #[arg(long, value_delimiter = ',', default_value = "corner2")]
+    pub cameras: Vec<String>,
+    /// Image width and height in pixels.
+    #[arg(long, default_value_t = 224)]
+    pub size: usize,
+    /// Render recipe: fast (no shadows, no MSAA) or default (MuJoCo's look, ~10x slower).
+    #[arg(long, default_value = "fast")]
+    pub render: String,
+    /// First seed; slot k uses seeds seed_base + 1000 k + attempt.
+    #[arg(long, default_value_t = 0)]
+    pub seed_base: u64,
+    /// Expert runs per slot before the slot is reported as failed.
+    #[arg(long, default_value_t = 20)]
+    pub max_attempts: u64,
+    /// Worker processes.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Internal: run as worker I of N (`I/N`), spawned by a parent `storm collect`.
+    #[arg(long, hide = true)]
+    pub worker: Option<String>,
+}
+
+struct Plan {
+    render: RenderConfig,
+    info: DatasetInfo,
+    jobs: Vec<(String, usize)>,
+}
+
+fn plan(args: &Args) -> Result<Plan> {
+    if args.env != "metaworld" {
+        bail!(
+            "unknown --env `{}`: only `metaworld` is available",
+            args.env
+        );
+    }
+    for t in &args.tasks {
+        metaworld::instruction(t)?;
+    }
+    if args.episodes == 0 || args.max_attempts == 0 || args.max_attempts > SEED_STRIDE {
+        bail!("--episodes must be > 0 and --max-attempts in 1..={SEED_STRIDE}");
+    }
+    let preset: RenderPreset = args.render.parse()?;
+    let render = RenderConfig::new(args.cameras.clone(), args.size, args.size, preset);
+    render.validate()?;
+    let info = DatasetInfo::new(
+        "metaworld",
+        FPS,
+        serde_json::to_value(&render)?,
+        &args.shift.to_string(),
+        &render.cameras,
+        (render.height, render.width),
+        PROPRIO_DIM,
+        STATE_DIM,
+        0, // physics state size differs per task (nq + nv + 7 nmocap); see each file
+        ACTION_DIM,
+    );
+    let jobs = args
+        .tasks
+        .iter()
+        .flat_map(|t| (0..args.episodes).map(move |k| (t.clone(), k)))
+        .collect();
+    Ok(Plan { render, info, jobs })
+}
+
+pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
+    let plan = plan(&args)?;
+    let writer = EpisodeWriter::create_or_open(&args.out, plan.info.clone())?;
+    if let Some(w) = &args.worker {
+        let (i, n) = w
+            .split_once('/')
+            .and_then(|(i, n)| Some((i.parse::<usize>().ok()?, n.parse::<usize>().ok()?)))
+            .filter(|(i, n)| i < n)
+            .ok_or_else(|| anyhow!("bad --worker `{w}`: expected I/N with I < N"))?;
+        let jobs: Vec<_> = plan
+            .jobs
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| j % n == i)
+            .map(|(_, x)| x.clone())
+            .collect();
+        return collect_jobs(&args, &plan.render, &writer, &jobs, venv, false);
+    }
+    let stale = writer.remove_stale_temporaries()?;
+    if stale > 0 {
+        eprintln!("removed {stale} temporary file(s) of an interrupted run");
+    }
+    let todo: Vec<_> = plan
+        .jobs
+        .iter()
+        .filter(|(t, k)| !writer.exists(t, *k))
+        .cloned()
+        .collect();
+    if todo.len() < plan.jobs.len() {
+        eprintln!(
+            "resuming: {} of {} episodes already in {}",
+            plan.jobs.len() - todo.len(),
+            plan.jobs.len(),
+            args.out.display()
+        );
+    }
+    let t0 = Instant::now();
+    let result = if args.workers <= 1 || todo.len() <= 1 {
+        collect_jobs(&args, &plan.render, &writer, &todo, venv, true)
+    } else {
+        spawn_workers(&args, &writer, &plan.jobs, venv)
+    };
+    let n = writer.write_index()?;
+    result?;
+    eprintln!(
+        "{} episodes in {} ({} new in {:.1}s)",
+        n,
+        args.out.display(),
+        todo.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+fn collect_jobs(
+    args: &Args,
+    render: &RenderConfig,
+    writer: &EpisodeWriter,
+    jobs: &[(String, usize)],
+    venv: Option<&Path>,
+    show_progress: bool,
+) -> Result<()> {
+    let jobs: Vec<_> = jobs.iter().filter(|(t, k)| !writer.exists(t, *k)).collect();
+    if jobs.is_empty() {
+        return Ok(());
+    }
+    python::start(venv)?;
+    let bar = show_progress.then(|| crate::util::progress::bar(jobs.len() as u64, "collect"));
+    let mut env: Option<MetaWorld> = None;
+    let mut failed = Vec::new();
+    for (task, slot) in jobs {
+        if env.as_ref().map(|e| &e.config().task) != Some(task) {
+            if let Some(mut old) = env.take() {
+                old.close();
+            }
+            let e = MetaWorld::new(&MetaWorldConfig::new(task, render.clone()))?;
+            env = Some(e);
+        }
+        let env = env.as_mut().expect("env just built");
+        if let Some(b) = &bar {
+            b.set_message(format!("{task} #{slot}"));
+        }
+        match demo(args, env, *slot)? {
+            Some((buffer, meta)) => {
+                writer.write(&buffer, meta)?;
+            }
+            None => failed.push(format!("{task} slot {slot}")),
+        }
+        if let Some(b) = &bar {
+            b.inc(1);
+        }
+    }
+    if let Some(b) = bar {
+        b.finish();
+    }
+    if let Some(mut e) = env {
+        e.close();
+    }
+    if !failed.is_empty() {
+        bail!(
+            "the expert failed {} times in a row on {} slot(s): {}",
+            args.max_attempts,
+            failed.len(),
+            failed.join(", ")
+        );
+    }
+    Ok(())
+}
+
+/// One slot: expert runs from successive seeds until one succeeds (None if none does).
+fn demo(
+    args: &Args,
+    env: &mut MetaWorld,
+    slot: usize,
+) -> Result<Option<(EpisodeBuffer, EpisodeMeta)>> {
+    let mut failed_seeds = Vec::new();
+    for attempt in 0..args.max_attempts {
+        let seed = args.seed_base + SEED_STRIDE * slot as u64 + attempt;
+        let spec = EpisodeSpec {
+            seed,
+            shift: args.shift,
+        };
+        let mut obs = env.reset(&spec)?;
+        if obs.frame.state.len() != STATE_DIM {
+            bail!(
+                "{}: observation has {} values, expected {STATE_DIM}",
+                env.config().task,
+                obs.frame.state.len()
+            );
+        }
+        let mut buffer = EpisodeBuffer::new();
+        loop {
+            let action = env.expert_action()?;
+            let step = env.step(&action)?;
+            buffer.push(&obs.frame, &action, step.reward, step.success_now)?;
+            obs = step.observation;
+            if step.success_now {
+                let meta = EpisodeMeta {
+                    task: env.config().task.clone(),
+                    instruction: env.instruction().to_string(),
+                    slot,
+                    seed,
+                    failed_seeds,
+                    shift: args.shift.to_string(),
+                    shift_params: env.shift_params().clone(),
+                    length: 0,
+                    success_step: None,
+                    policy: env.policy_name().to_string(),
+                };
+                return Ok(Some((buffer, meta)));
+            }
+            if step.done {
+                break;
+            }
+        }
+        failed_seeds.push(seed);
+    }
+    Ok(None)
+}
+
+/// Run `args.workers` child processes of this binary over disjoint slots; the parent shows
+/// progress by counting finished episode files.
+fn spawn_workers(
+    args: &Args,
+    writer: &EpisodeWriter,
+    jobs: &[(String, usize)],
+    venv: Option<&Path>,
+) -> Result<()> {
+    let exe = std::env::current_exe().context("locating the storm binary")?;
+    let venv = python::resolve_venv(venv)?;
+    let venv = venv.canonicalize().unwrap_or(venv);
+    let n = args.workers;
+    let mut children = Vec::new();
+    for i in 0..n {
+        let mut cmd = Command::new(&exe);
+        cmd.arg("--python-venv")
+            .arg(&venv)
+            .arg("collect")
+            .arg("--env")
+            .arg(&args.env)
+            .arg("--tasks")
+            .arg(args.tasks.join(","))
+            .arg("--episodes")
+            .arg(args.episodes.to_string())
+            .arg("--out")
+            .arg(&args.out)
+            .arg("--shift")
+            .arg(args.shift.to_string())
+            .arg("--cameras")
+            .arg(args.cameras.join(","))
+            .arg("--size")
+            .arg(args.size.to_string())
+            .arg("--render")
+            .arg(&args.render)
+            .arg("--seed-base")
+            .arg(args.seed_base.to_string())
+            .arg("--max-attempts")
+            .arg(args.max_attempts.to_string())
+            .arg("--worker")
+            .arg(format!("{i}/{n}"));
+        children.push(
+            cmd.spawn()
+                .with_context(|| format!("starting worker {i}"))?,
+        );
+    }
+    let done = || jobs.iter().filter(|(t, k)| writer.exists(t, *k)).count() as u64;
+    let bar = crate::util::progress::bar(jobs.len() as u64, "collect");
+    let mut failures = Vec::new();
+    let mut running: Vec<_> = children.into_iter().enumerate().collect();
+    while !running.is_empty() {
+        std::thread::sleep(Duration::from_millis(500));
+        bar.set_position(done());
+        let mut still = Vec::new();
+        for (i, mut c) in running {
+            match c.try_wait()? {
+                Some(status) if !status.success() => {
+                    failures.push(format!("worker {i} exited with {status}"))
+                }
+                Some(_) => {}
+                None => still.push((i, c)),
+            }
+        }
+        running = still;
+    }
+    bar.set_position(done());
+    bar.finish();
+    if !failures.is_empty() {
+        bail!(
+            "{} (finished episodes are kept; rerun to resume)",
+            failures.join("; ")
+        );
+    }
+    Ok(())
+}
