@@ -19,6 +19,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 from storm_envs import metaworld_env, render  # noqa: E402
 
 RECIPES = {
+    "none": None,  # no camera: the per-step cost without rendering
     "fast": dict(shadows=False, msaa_samples=0, reflection=False, skybox=False),
     "default": dict(shadows=True, msaa_samples=4, reflection=True, skybox=True),
 }
@@ -34,7 +35,8 @@ def main():
     print("| loop | recipe | task | size | steps | frames/s | ms/frame |")
     print("|---|---|---|---|---|---|---|")
     for name, settings in RECIPES.items():
-        env = metaworld_env.MetaWorldEnv(a.task, [a.camera], a.size, a.size, settings)
+        cams = [a.camera] if settings else []
+        env = metaworld_env.MetaWorldEnv(a.task, cams, a.size, a.size, settings or RECIPES["fast"])
         env.reset(0)
         env.step(env.expert_action())  # warm-up: first frame, lazy allocations
         done, seed = 0, 1
@@ -42,7 +44,8 @@ def main():
         t = time.perf_counter()
         while done < a.steps:
             images, _state, _sim, _r, _success, truncated = env.step(env.expert_action())
-            _ = render.oriented(images[0], env.orientations[0])  # the copy the Rust side makes
+            if images:
+                _ = render.oriented(images[0], env.orientations[0])  # the copy the Rust side makes
             done += 1
             if truncated:
                 seed += 1

@@ -53,13 +53,17 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
 fn bench(args: &Args, steps: usize) -> Result<()> {
     println!("| loop | recipe | task | size | steps | frames/s | ms/frame |");
     println!("|---|---|---|---|---|---|---|");
-    for preset in [RenderPreset::Fast, RenderPreset::Default] {
-        let render = RenderConfig::new(
-            vec!["corner2".into()],
-            args.bench_size,
-            args.bench_size,
-            preset,
-        );
+    // "none" renders no camera, so its row is the bridge's per-step cost without rendering.
+    for (name, cameras, preset) in [
+        ("none", vec![], RenderPreset::Fast),
+        ("fast", vec!["corner2".to_string()], RenderPreset::Fast),
+        (
+            "default",
+            vec!["corner2".to_string()],
+            RenderPreset::Default,
+        ),
+    ] {
+        let render = RenderConfig::new(cameras, args.bench_size, args.bench_size, preset);
         let mut env = MetaWorld::new(&MetaWorldConfig::new(&args.bench_task, render))?;
         let spec = |seed| EpisodeSpec {
             seed,
@@ -74,7 +78,7 @@ fn bench(args: &Args, steps: usize) -> Result<()> {
         for _ in 0..steps {
             let a = env.expert_action()?;
             let s = env.step(&a)?;
-            std::hint::black_box(&s.observation.frame.images[0].rgb);
+            std::hint::black_box(&s.observation.frame);
             if s.done {
                 seed += 1;
                 env.reset(&spec(seed))?;
@@ -84,11 +88,7 @@ fn bench(args: &Args, steps: usize) -> Result<()> {
         env.close();
         println!(
             "| rust (bridge) | {} | {} | {} | {steps} | {:.1} | {:.1} |",
-            if preset == RenderPreset::Fast {
-                "fast"
-            } else {
-                "default"
-            },
+            name,
             args.bench_task,
             args.bench_size,
             steps as f64 / dt,
