@@ -268,6 +268,23 @@ fn errors_name_the_task_and_the_cause() {
     assert!(e.step(&[0.0; 4]).is_err(), "stepping past the horizon");
     e.close();
 
+    // A venv of another Python version is refused before it can half-load.
+    let other = std::env::temp_dir().join(format!("storm-venv39-{}", std::process::id()));
+    std::fs::create_dir_all(other.join("lib/python3.9/site-packages")).unwrap();
+    std::fs::write(
+        other.join("pyvenv.cfg"),
+        "home = /usr/bin\nversion = 3.9.18\n",
+    )
+    .unwrap();
+    let wrong = python::start(Some(&other)).err().unwrap();
+    let msg = wrong.to_string();
+    assert!(matches!(wrong, EnvError::BadVenv { .. }), "{msg}");
+    assert!(
+        msg.contains("3.9.18") && msg.contains(python::PYTHON_VERSION),
+        "{msg}"
+    );
+    std::fs::remove_dir_all(&other).unwrap();
+
     let missing = python::start(Some(std::path::Path::new("/nonexistent/venv")))
         .err()
         .unwrap();
