@@ -17,7 +17,7 @@ fn start() -> std::sync::MutexGuard<'static, ()> {
 }
 
 fn env(task: &str, size: usize) -> MetaWorld {
-    let render = RenderConfig::new(vec!["corner2".into()], size, size, RenderPreset::Fast);
+    let render = RenderConfig::new(vec!["corner4".into()], size, size, RenderPreset::Fast);
     MetaWorld::new(&MetaWorldConfig::new(task, render)).expect("env")
 }
 
@@ -64,7 +64,7 @@ fn a_real_episode_renders_steps_and_succeeds() {
     let img = &obs.frame.images[0];
     assert_eq!(
         (img.camera.as_str(), img.height, img.width, img.rgb.len()),
-        ("corner2", 96, 96, 96 * 96 * 3)
+        ("corner4", 96, 96, 96 * 96 * 3)
     );
     assert!(img.rgb.iter().any(|&v| v != img.rgb[0]), "blank frame");
     assert_eq!(obs.frame.proprio.len(), 4);
@@ -195,7 +195,7 @@ fn two_envs_in_one_thread_keep_their_own_frames() {
 fn default_render_recipe_differs_from_fast() {
     let _g = start();
     let mut fast = env("reach-v3", 64);
-    let r = RenderConfig::new(vec!["corner2".into()], 64, 64, RenderPreset::Default);
+    let r = RenderConfig::new(vec!["corner4".into()], 64, 64, RenderPreset::Default);
     let mut slow = MetaWorld::new(&MetaWorldConfig::new("reach-v3", r)).unwrap();
     let f = fast.reset(&spec(0, Shift::None)).unwrap();
     let s = slow.reset(&spec(0, Shift::None)).unwrap();

@@ -54,7 +54,7 @@ fn two_demos_are_written_read_back_and_resumed() {
         assert_eq!(ep.meta.slot, i);
         assert_eq!(ep.meta.instruction, "reach the goal with the gripper");
         assert_eq!(ep.meta.policy, "metaworld.policies.SawyerReachV3Policy");
-        assert_eq!(ep.images("corner2").unwrap().dims(), &[t, 64, 64, 3]);
+        assert_eq!(ep.images("corner4").unwrap().dims(), &[t, 64, 64, 3]);
         assert_eq!(ep.actions().unwrap().dims(), &[t, 4]);
         assert_eq!(ep.proprio().unwrap().dims(), &[t, 4]);
         assert_eq!(

@@ -100,7 +100,8 @@ class MetaWorldEnv:
         # the observation reset() returns and a frame rendered from it show the previous layout.
         # The observation is recomputed from the forwarded state (frame stack = current, as
         # MetaWorld's reset does) so the first image, state and expert input agree.
-        self.shift_params = self.scene.apply(shift_kind, shift_level, _shift_rng(seed))
+        self.shift_params = self.scene.apply(shift_kind, shift_level, _shift_rng(seed),
+                                             [(c, self.width / self.height) for c in self.camera_ids])
         env = self.env
         env._prev_obs = env._get_curr_obs_combined_no_goal().copy()
         obs = env._get_obs()

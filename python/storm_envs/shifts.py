@@ -168,10 +168,12 @@ class Scene:
         mdl.body_pos[b] = s["body_pos"][b]
         mdl.body_quat[b] = s["body_quat"][b]
 
-    def apply(self, kind, level, rng):
+    def apply(self, kind, level, rng, cameras=()):
         """Restore the ID scene, then apply shift `kind` ("none" | "lighting" | "texture" |
         "distractors") at `level`, drawing every parameter from the numpy Generator `rng`.
-        Returns a dict of the drawn parameters (recorded with the episode)."""
+        Every camera in `cameras`, (model camera id, width / height) pairs, must see every
+        distractor. Returns a dict of the
+        drawn parameters (recorded with the episode)."""
         self.restore()
         if kind == "none":
             params = {}
@@ -182,7 +184,7 @@ class Scene:
                 raise RuntimeError("texture shift before ensure_textures()")
             params = self._texture(rng)
         elif kind == "distractors":
-            params = self._distractors(level, rng)
+            params = self._distractors(level, rng, cameras)
         else:
             raise ValueError(f"unknown shift kind {kind!r}: expected none, lighting, texture, distractors")
         mujoco.mj_forward(self.model, self.env.data)
@@ -229,7 +231,22 @@ class Scene:
         self.model.geom_matid[self.floor_geoms] = self.floor_mats[f]
         return {"table": _TABLE_TEXTURES[t], "floor": _FLOOR_TEXTURES[f]}
 
-    def _distractors(self, level, rng):
+    def _visible(self, point, radius, cameras):
+        """Is a sphere at `point` inside every camera's image, with a margin? A distractor out
+        of frame would make the episode an unshifted one without anyone noticing."""
+        mdl, data = self.model, self.env.data
+        for c, aspect in cameras:
+            rel = data.cam_xmat[c].reshape(3, 3).T @ (point - data.cam_xpos[c])
+            depth = -rel[2]  # MuJoCo cameras look along their -z axis
+            if depth <= radius:
+                return False
+            half_y = np.tan(np.deg2rad(mdl.cam_fovy[c]) / 2)  # fovy is the vertical angle
+            if (abs(rel[0]) + radius > 0.85 * half_y * aspect * depth
+                    or abs(rel[1]) + radius > 0.85 * half_y * depth):
+                return False
+        return True
+
+    def _distractors(self, level, rng, cameras=()):
         if level not in DISTRACTOR_COUNTS:
             raise ValueError(f"unknown distractor level {level!r}: expected easy, medium, hard")
         mdl, data = self.model, self.env.data
@@ -245,13 +262,17 @@ class Scene:
             shape = _SHAPES[int(rng.integers(len(_SHAPES)))]
             size, half_h, radius = _shape_size(shape, rng)
             best, best_gap = None, -np.inf
-            for _ in range(200):
+            for _ in range(400):
                 xy = np.array([rng.uniform(*_TABLE_X), rng.uniform(*_TABLE_Y)])
+                if not self._visible(np.array([xy[0], xy[1], half_h]), radius, cameras):
+                    continue
                 gap = min([np.linalg.norm(xy - c) - r - radius for c, r in keep_out + placed] or [np.inf])
                 if gap > best_gap:
                     best, best_gap = xy, gap
                 if gap > 0.01:
                     break
+            if best is None:
+                raise RuntimeError(f"no table position for a distractor is visible from cameras {list(cameras)}")
             gi, bi = self.d_geoms[k], self.d_bodies[k]
             yaw = rng.uniform(0, 2 * np.pi)
             rgba = np.append(rng.uniform(0.05, 1.0, size=3), 1.0)

@@ -43,7 +43,9 @@ pub struct Args {
     pub shift: Shift,
     /// Comma-separated camera names (MetaWorld: topview, corner, corner2, corner3, corner4,
     /// behindGripper, gripperPOV).
-    #[arg(long, value_delimiter = ',', default_value = "corner2")]
+    /// The default, corner4, is the close view that LeRobot and lerobot/metaworld_mt50 get by
+    /// moving corner2 to (0.75, 0.075, 0.7); plain corner2 shows the puck as a few pixels.
+    #[arg(long, value_delimiter = ',', default_value = "corner4")]
     pub cameras: Vec<String>,
     /// Image width and height in pixels.
     #[arg(long, default_value_t = 224)]

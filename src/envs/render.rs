@@ -61,7 +61,8 @@ impl RenderConfig {
 
 impl Default for RenderConfig {
     fn default() -> Self {
-        Self::new(vec!["corner2".into()], 224, 224, RenderPreset::Fast)
+        // corner4: the close view LeRobot's MetaWorld datasets use (corner2 moved to corner4's spot).
+        Self::new(vec!["corner4".into()], 224, 224, RenderPreset::Fast)
     }
 }
 
