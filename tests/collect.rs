@@ -244,6 +244,7 @@ fn nouns_and_doctor_commands() {
         "mujoco      3.3.0",
         "spacy model en_core_web_sm",
         "render      ok",
+        "id scene    identical to MetaWorld's own model (max |diff| 0)",
     ] {
         assert!(text.contains(want), "{want} not in\n{text}");
     }

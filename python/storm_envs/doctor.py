@@ -53,4 +53,45 @@ def report():
     except Exception as e:
         ok = False
         lines.append(f"render      FAILED: {type(e).__name__}: {e}")
+    try:
+        diff = pristine_difference()
+        if diff != 0:
+            ok = False
+        lines.append(f"id scene    {'identical to' if diff == 0 else 'DIFFERS from'} MetaWorld's own model (max |diff| {diff})")
+    except Exception as e:
+        ok = False
+        lines.append(f"id scene    FAILED: {type(e).__name__}: {e}")
     return ok, "\n".join(lines)
+
+
+def pristine_difference(task="drawer-open-v3", seed=3, size=64, camera="corner4"):
+    """Largest pixel difference between a frame of MetaWorld's unmodified model and the
+    bridge's frame of the same in-distribution episode. The bridge recompiles the model with
+    render-only additions (shifts.py); hidden, they must change nothing."""
+    import pickle
+
+    import metaworld
+    import mujoco
+    import numpy as np
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    from storm_envs import metaworld_env, render
+
+    fast = dict(shadows=False, msaa_samples=0, reflection=False, skybox=False)
+    cls = ALL_V3_ENVIRONMENTS[task]
+    env = cls()
+    env.set_task(metaworld.Task(env_name=task, data=pickle.dumps(
+        dict(env_cls=cls, rand_vec=np.zeros(0), partially_observable=False))))
+    env._freeze_rand_vec = False
+    env.seeded_rand_vec = True
+    env.seed(seed)
+    env.reset()
+    mujoco.mj_forward(env.model, env.data)  # as the bridge does after reset (see metaworld_env)
+    r = render.Renderer(env.model, size, size, fast)
+    plain = r.render(env.data, env.model.camera(camera).id)
+    r.close()
+    env.close()
+    ours = metaworld_env.MetaWorldEnv(task, [camera], size, size, fast)
+    frames, _, _ = ours.reset(seed)
+    ours.close()
+    return int(np.abs(plain.astype(int) - frames[0].astype(int)).max())
