@@ -8,4 +8,7 @@ if ! command -v cargo >/dev/null 2>&1; then
   echo "cargo not found: install Rust (https://rustup.rs) first" >&2
   exit 1
 fi
+# The simulator tests drive the real MetaWorld through the embedded Python: set up its venv
+# (./.venv; idempotent, about two seconds when already done).
+bash scripts/setup-python.sh
 cargo test --locked "$@"

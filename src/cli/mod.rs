@@ -2,11 +2,14 @@
 //! and writes its outputs atomically. The only users of clap and anyhow.
 
 mod bench;
+mod collect;
 mod data;
 mod discover;
+mod doctor;
 mod embed_text;
 mod eval_masks;
 mod features;
+mod nouns;
 mod pretrain;
 mod synth;
 
@@ -25,6 +28,10 @@ pub struct Cli {
     /// CPU threads for candle's kernels (default: all cores).
     #[arg(long, global = true)]
     pub threads: Option<usize>,
+    /// Python venv for the simulators (default: $STORM_VENV, else ./.venv); made by
+    /// scripts/setup-python.sh.
+    #[arg(long, global = true)]
+    pub python_venv: Option<std::path::PathBuf>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -47,6 +54,12 @@ pub enum Command {
     Pretrain(pretrain::Args),
     /// Object discovery with a trained module: metrics JSON, a Table-I Markdown table, overlays.
     Discover(discover::Args),
+    /// Scripted-expert demonstrations (MetaWorld) into an episode dataset.
+    Collect(collect::Args),
+    /// Nouns of an instruction (spaCy) plus "robot arm", one per line.
+    Nouns(nouns::Args),
+    /// Check the simulator stack: venv, versions, a headless render.
+    Doctor(doctor::Args),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -64,5 +77,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Synth(a) => synth::run(a),
         Command::Pretrain(a) => pretrain::run(a, &device),
         Command::Discover(a) => discover::run(a, &device),
+        Command::Collect(a) => collect::run(a, cli.python_venv.as_deref()),
+        Command::Nouns(a) => nouns::run(a, cli.python_venv.as_deref()),
+        Command::Doctor(a) => doctor::run(a, cli.python_venv.as_deref()),
     }
 }

@@ -15,6 +15,7 @@
 //! ```
 
 pub mod coco;
+pub mod episodes;
 pub mod feature_cache;
 pub mod image;
 pub mod nouns_select;
