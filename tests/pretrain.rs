@@ -52,27 +52,11 @@ cache_dir = "{cache}"
     toml::from_str(&text).unwrap()
 }
 
+/// The coco-mini fixture through the real COCO reader (8 images; the last 2 held out).
 fn scenes() -> Vec<Scene> {
-    let names = [
-        ["red cube", "blue sphere"],
-        ["green cylinder", "robot arm"],
-        ["yellow cube", "red sphere"],
-        ["drawer", "cup"],
-    ];
-    storm::data::image::list_images(&fixture("coco-mini/images"))
-        .unwrap()
-        .iter()
-        .enumerate()
-        .map(|(i, p)| Scene {
-            id: format!("img{i}"),
-            image: storm::data::image::load(p).unwrap(),
-            nouns: names[i % 4]
-                .iter()
-                .map(|s| s.to_string())
-                .chain((0..i % 3).map(|j| format!("thing {j}")))
-                .collect(),
-        })
-        .collect()
+    let ds =
+        storm::data::Dataset::open(storm::data::Format::Coco, &fixture("coco-mini"), None).unwrap();
+    ds.iter().collect::<Result<Vec<_>, _>>().unwrap()
 }
 
 fn losses(run: &std::path::Path) -> Vec<(u64, String)> {
@@ -183,4 +167,113 @@ fn resume_reproduces_the_uninterrupted_run() {
     .unwrap()
     .to_string();
     assert!(err.contains("nothing to resume"), "{err}");
+}
+
+fn last_json(path: &std::path::Path, key: &str) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap();
+    text.lines()
+        .rev()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .find(|v| v.get(key).is_some())
+        .unwrap_or_else(|| panic!("no `{key}` in {}", path.display()))
+}
+
+/// configs/pretrain-cpu.toml on `storm synth` scenes with the tiny fixture backbones, through
+/// the real binary: the reconstruction loss falls and held-out FG-ARI beats the untrained module.
+/// Measured on this 2-core machine (README): FG-ARI 1.5 untrained vs 7.8 after 600 steps; the
+/// assertion asks for a 3-point margin. Random-weight backbones carry little object information,
+/// so absolute values stay low.
+#[test]
+fn cpu_config_learns_on_synth_scenes() {
+    let root = tmp_dir("pretrain-learns");
+    let s = |p: &std::path::Path| p.display().to_string();
+    let data = root.join("synth");
+    let (ok, _, err) = common::storm(&[
+        "synth",
+        "--out",
+        &s(&data),
+        "--images",
+        "200",
+        "--size",
+        "128",
+    ]);
+    assert!(ok, "{err}");
+    let run = |out: &std::path::Path, steps: Option<&str>| {
+        let (data_s, out_s) = (s(&data), s(out));
+        let mut args = vec![
+            "pretrain",
+            "--config",
+            "configs/pretrain-cpu.toml",
+            "--data",
+            &data_s,
+            "--quiet",
+        ];
+        args.extend(["--out", &out_s]);
+        if let Some(st) = steps {
+            args.extend(["--steps", st]);
+        }
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_storm"))
+            .args(&args)
+            .env("STORM_CACHE", root.join("cache"))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    run(&root.join("untrained"), Some("0"));
+    run(&root.join("trained"), None);
+    let untrained = last_json(&root.join("untrained/metrics.jsonl"), "val_fg_ari");
+    let trained = last_json(&root.join("trained/metrics.jsonl"), "val_fg_ari");
+    let text = std::fs::read_to_string(root.join("trained/metrics.jsonl")).unwrap();
+    let recs: Vec<f64> = text
+        .lines()
+        .filter_map(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .unwrap()
+                .get("l_rec")
+                .and_then(|v| v.as_f64())
+        })
+        .collect();
+    assert_eq!(recs.len(), 600);
+    let head: f64 = recs[..20].iter().sum::<f64>() / 20.0;
+    let tail: f64 = recs[recs.len() - 20..].iter().sum::<f64>() / 20.0;
+    assert!(tail < 0.5 * head, "l_rec {head} → {tail}");
+    let (a, b) = (
+        untrained["val_fg_ari"].as_f64().unwrap(),
+        trained["val_fg_ari"].as_f64().unwrap(),
+    );
+    eprintln!(
+        "held-out FG-ARI untrained {a:.4} trained {b:.4}; mBO^i {} → {}",
+        untrained["val_mbo_instance"], trained["val_mbo_instance"]
+    );
+    assert!(b > a + 0.03, "FG-ARI untrained {a} trained {b}");
+    // The exported module scores through `storm discover` too.
+    let (ok, out, err) = common::storm(&[
+        "discover",
+        "--checkpoint",
+        &s(&root.join("trained")),
+        "--dataset",
+        "coco",
+        "--root",
+        &s(&data),
+        "--out",
+        &s(&root.join("disc.json")),
+        "--limit",
+        "24",
+        "--overlays",
+        "2",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("FG-ARI"), "{out}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("disc.json")).unwrap()).unwrap();
+    assert!(
+        report["fg_ari"].as_f64().is_some() && report["binding_hits"].as_f64().is_some(),
+        "{report}"
+    );
+    assert_eq!(
+        std::fs::read_dir(root.join("disc-overlays"))
+            .unwrap()
+            .count(),
+        2
+    );
 }
