@@ -401,6 +401,25 @@ fn robomimic_hdf5_demos_import_into_episodes() {
     let out = dir.join("episodes");
     let r = storm::envs::hdf5::import_robomimic(&file, &out, &Default::default()).unwrap();
     assert_eq!((r.episodes, r.frames), (2, 10));
+    // The same import from the command line, and the result through `data inspect`.
+    let cli_out = dir.join("episodes-cli");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_storm"))
+        .args(["data", "import", "--hdf5"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&cli_out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout).contains("imported 2 episodes (10 frames)"));
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_storm"))
+        .args(["data", "inspect", "--format", "episodes", "--root"])
+        .arg(&cli_out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stdout)
+        .contains("KITCHEN_SCENE10_open_the_top_drawer_of_the_cabinet"));
     assert_eq!(r.task, "KITCHEN_SCENE10_open_the_top_drawer_of_the_cabinet");
     let store = storm::data::episodes::EpisodeStore::open(&out).unwrap();
     assert_eq!(store.len(), 2);

@@ -22,6 +22,24 @@ pub struct Args {
 pub enum DataCommand {
     /// Decode a dataset, print a summary and optionally dump its instance masks.
     Inspect(InspectArgs),
+    /// Import LIBERO / robomimic HDF5 demonstrations (`data/demo_<i>`) into an episode dataset.
+    Import(ImportArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ImportArgs {
+    /// The `*_demo.hdf5` file.
+    #[arg(long)]
+    pub hdf5: PathBuf,
+    /// Episode dataset folder (created, or extended when its settings match).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Task name (default: the file name without `_demo.hdf5`).
+    #[arg(long)]
+    pub task: Option<String>,
+    /// Keep robosuite's upside-down frames as stored instead of turning them upright.
+    #[arg(long)]
+    pub as_stored: bool,
 }
 
 /// Dataset formats `storm data` understands; new formats add a variant here and an arm in `run`.
@@ -33,6 +51,8 @@ pub enum FormatArg {
     Vgcoco,
     /// PASCAL VOC 2012 segmentation layout.
     Voc,
+    /// An episode dataset written by `storm collect` / `storm data import`.
+    Episodes,
 }
 
 #[derive(Debug, clap::Args)]
@@ -55,13 +75,35 @@ pub struct InspectArgs {
     pub limit: Option<usize>,
 }
 
-pub fn run(args: Args) -> Result<()> {
+pub fn run(args: Args, python_venv: Option<&std::path::Path>) -> Result<()> {
     match args.command {
         DataCommand::Inspect(a) => match a.format {
             FormatArg::Coco => inspect_images(a, Format::Coco),
             FormatArg::Vgcoco => inspect_images(a, Format::VgCoco),
             FormatArg::Voc => inspect_images(a, Format::Voc),
+            FormatArg::Episodes => {
+                print!("{}", crate::data::episodes::summarize(&a.root)?);
+                Ok(())
+            }
         },
+        DataCommand::Import(a) => {
+            // h5py does the reading, so the embedded Python starts first.
+            crate::envs::python::start(python_venv)?;
+            let opts = crate::envs::hdf5::ImportOptions {
+                task: a.task.clone(),
+                upright: !a.as_stored,
+            };
+            let r = crate::envs::hdf5::import_robomimic(&a.hdf5, &a.out, &opts)?;
+            println!(
+                "imported {} episodes ({} frames) of `{}` (\"{}\") into {}",
+                r.episodes,
+                r.frames,
+                r.task,
+                r.instruction,
+                a.out.display()
+            );
+            Ok(())
+        }
     }
 }
 

@@ -73,7 +73,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::EmbedText(a) => embed_text::run(a, &device),
         Command::EvalMasks(a) => eval_masks::run(a, cli.threads),
         Command::Bench(a) => bench::run(a, &device),
-        Command::Data(a) => data::run(a),
+        Command::Data(a) => data::run(a, cli.python_venv.as_deref()),
         Command::Synth(a) => synth::run(a),
         Command::Pretrain(a) => pretrain::run(a, &device),
         Command::Discover(a) => discover::run(a, &device),
