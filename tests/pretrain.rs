@@ -149,6 +149,28 @@ fn resume_reproduces_the_uninterrupted_run() {
     let (module, _, info) = storm::pipeline::load_module(&full.root, &dev).unwrap();
     assert_eq!(info.step, 6);
     assert_eq!(module.cfg, cfg.slots);
+    // A recording asked of a build without rerun says how to rebuild, before training starts.
+    #[cfg(not(feature = "rerun"))]
+    {
+        let opts = PretrainOptions {
+            rerun: Some(root.join("x.rrd")),
+            quiet: true,
+            ..Default::default()
+        };
+        let err = pretrain::train(
+            &cfg,
+            &frozen,
+            &train,
+            &val,
+            &RunDir::new(&root.join("viz")),
+            &opts,
+            &dev,
+        )
+        .err()
+        .unwrap()
+        .to_string();
+        assert!(err.contains("--features rerun"), "{err}");
+    }
     // A resume without a checkpoint is a clear error.
     let err = pretrain::train(
         &cfg,

@@ -32,6 +32,10 @@ pub struct Args {
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// Record losses, a held-out image and its slot masks to this rerun .rrd file (needs a build
+    /// with `--features rerun`).
+    #[arg(long)]
+    pub rerun: Option<PathBuf>,
 }
 
 pub fn open_dataset(
@@ -85,6 +89,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         resume: args.resume,
         stop_at: args.stop_at,
         quiet: args.quiet,
+        rerun: args.rerun.clone(),
     };
     let s = pretrain::train(&cfg, &frozen, &train, &val, &run_dir, &opts, device)
         .map_err(|e| anyhow::anyhow!("{e}"))?;

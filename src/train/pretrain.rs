@@ -31,6 +31,7 @@ use crate::train::optim::{AdamW, AdamWConfig};
 use crate::train::schedule::{warmup_cosine, ScheduleConfig};
 use crate::util::log::MetricsLog;
 use crate::util::rng::Rng;
+use crate::viz::Recorder;
 
 pub use crate::pipeline::{Error, Result};
 
@@ -132,6 +133,9 @@ pub struct PretrainOptions {
     pub stop_at: Option<u64>,
     /// Hide the progress bar.
     pub quiet: bool,
+    /// Record losses, the first held-out image and its slot masks to this rerun `.rrd` file
+    /// (needs a build with `--features rerun`).
+    pub rerun: Option<PathBuf>,
 }
 
 /// Resumable position in the data and the stochastic parts of training.
@@ -394,10 +398,11 @@ pub fn validate_discovery(
     val: &[&Scene],
     cfg: &PretrainConfig,
     device: &Device,
-) -> Result<Option<MetricSummary>> {
+) -> Result<Option<(MetricSummary, (Vec<f32>, Vec<usize>))>> {
     if val.is_empty() {
         return Ok(None);
     }
+    let mut first = None;
     let dcfg = DiscoveryConfig {
         seed: cfg.run.seed,
         ..DiscoveryConfig::default()
@@ -410,7 +415,7 @@ pub fn validate_discovery(
             .map(|s| frozen.feature_cache.get(&s.id, "dinov2", device))
             .collect::<std::result::Result<Vec<_>, _>>()?;
         let feats = Tensor::stack(&feats, 0)?;
-        score_batch(
+        let (masks, shape) = score_batch(
             module,
             &frozen.models,
             &feats,
@@ -420,9 +425,30 @@ pub fn validate_discovery(
             &mut acc,
             device,
         )?;
+        if first.is_none() {
+            let per = shape[1] * shape[2] * shape[3];
+            first = Some((masks[..per].to_vec(), vec![shape[1], shape[2], shape[3]]));
+        }
         start += chunk.len();
     }
-    Ok(Some(acc.summary()))
+    Ok(Some((acc.summary(), first.expect("val is not empty"))))
+}
+
+type Discovery = Option<(MetricSummary, (Vec<f32>, Vec<usize>))>;
+
+/// The first held-out image and its decoder masks, to the recording (a no-op when disabled).
+fn record_validation(rec: &Recorder, step: u64, val: &[&Scene], d: &Discovery) -> Result<()> {
+    if let (Some(s), Some((_, (m, shape)))) = (val.first(), d) {
+        rec.image(
+            "val/image",
+            step,
+            &s.image.data,
+            s.image.height,
+            s.image.width,
+        )?;
+        rec.masks("val/decoder_masks", step, m, shape[0], shape[1], shape[2])?;
+    }
+    Ok(())
 }
 
 fn log_validation(
@@ -468,6 +494,8 @@ pub fn train(
     opts: &PretrainOptions,
     device: &Device,
 ) -> Result<RunSummary> {
+    // First, so that a build without rerun fails before anything is written.
+    let rec = Recorder::to_file(opts.rerun.as_deref(), "storm-pretrain")?;
     if train_scenes.is_empty() {
         return Err(err(
             "no training images (check the data folder and data.val_images)",
@@ -551,6 +579,16 @@ pub fn train(
             stats.total, stats.l_rec, stats.l_sem, stats.l_pen
         ));
         bar.inc(1);
+        if rec.is_enabled() {
+            for (name, v) in [
+                ("loss/total", stats.total),
+                ("loss/l_rec", stats.l_rec),
+                ("loss/l_sem", stats.l_sem),
+                ("loss/l_pen", stats.l_pen),
+            ] {
+                rec.scalar(name, state.step, v)?;
+            }
+        }
         if state.step % cfg.run.checkpoint_every == 0 {
             save(&state, &opt)?;
         }
@@ -560,7 +598,8 @@ pub fn train(
         {
             if let Some(v) = validate_losses(&module, frozen, val_scenes, cfg, device)? {
                 let d = validate_discovery(&module, frozen, val_scenes, cfg, device)?;
-                log_validation(&mut log, state.step, &v, d.as_ref(), false)?;
+                record_validation(&rec, state.step, val_scenes, &d)?;
+                log_validation(&mut log, state.step, &v, d.as_ref().map(|x| &x.0), false)?;
             }
         }
     }
@@ -570,9 +609,18 @@ pub fn train(
     }
     let val = validate_losses(&module, frozen, val_scenes, cfg, device)?;
     let discovery = validate_discovery(&module, frozen, val_scenes, cfg, device)?;
+    record_validation(&rec, state.step, val_scenes, &discovery)?;
+    rec.flush()?;
     if let Some(v) = &val {
-        log_validation(&mut log, state.step, v, discovery.as_ref(), true)?;
+        log_validation(
+            &mut log,
+            state.step,
+            v,
+            discovery.as_ref().map(|x| &x.0),
+            true,
+        )?;
     }
+    let discovery = discovery.map(|x| x.0);
     export_module(
         &run.root,
         &map,
