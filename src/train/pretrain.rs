@@ -390,6 +390,9 @@ pub fn validate_losses(
     }))
 }
 
+/// Held-out discovery metrics and the first image's soft masks `(K, h, w)` with their shape.
+type Discovery = Option<(MetricSummary, (Vec<f32>, Vec<usize>))>;
+
 /// Object-discovery metrics of the module on held-out images (decoder masks, centre-crop
 /// protocol, nouns from the annotations), from the cached features.
 pub fn validate_discovery(
@@ -398,7 +401,7 @@ pub fn validate_discovery(
     val: &[&Scene],
     cfg: &PretrainConfig,
     device: &Device,
-) -> Result<Option<(MetricSummary, (Vec<f32>, Vec<usize>))>> {
+) -> Result<Discovery> {
     if val.is_empty() {
         return Ok(None);
     }
@@ -433,8 +436,6 @@ pub fn validate_discovery(
     }
     Ok(Some((acc.summary(), first.expect("val is not empty"))))
 }
-
-type Discovery = Option<(MetricSummary, (Vec<f32>, Vec<usize>))>;
 
 /// The first held-out image and its decoder masks, to the recording (a no-op when disabled).
 fn record_validation(rec: &Recorder, step: u64, val: &[&Scene], d: &Discovery) -> Result<()> {
