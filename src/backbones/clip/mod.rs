@@ -215,11 +215,18 @@ impl EncoderLayer {
     }
 }
 
-/// Read a CLIP checkpoint into a `VarBuilder` (names are the hub's; no renames).
-pub(crate) fn var_builder(
+/// Build one tower from a CLIP checkpoint (names are the hub's; no renames), naming the file
+/// in any error.
+pub(crate) fn load_tower<T>(
     weights: &Weights,
     dtype: DType,
     device: &Device,
-) -> std::result::Result<VarBuilder<'static>, LoadError> {
-    weights.var_builder(dtype, device, str::to_string)
+    build: impl FnOnce(&ClipConfig, VarBuilder) -> Result<T>,
+) -> std::result::Result<T, LoadError> {
+    let cfg = ClipConfig::load(weights)?;
+    let vb = weights.var_builder(dtype, device, str::to_string)?;
+    build(&cfg, vb).map_err(|source| LoadError::Model {
+        path: weights.display_path(),
+        source,
+    })
 }

@@ -8,7 +8,7 @@
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::{var_builder, ClipConfig, ClipTextConfig, EncoderLayer};
+use super::{load_tower, ClipConfig, ClipTextConfig, EncoderLayer};
 use crate::backbones::{LoadError, Weights};
 use crate::nn::attention::causal_mask;
 use crate::nn::norm::LayerNorm;
@@ -82,12 +82,7 @@ impl ClipText {
         dtype: DType,
         device: &Device,
     ) -> std::result::Result<Self, LoadError> {
-        let cfg = ClipConfig::load(weights)?;
-        let vb = var_builder(weights, dtype, device)?;
-        Self::new(&cfg, vb).map_err(|source| LoadError::Model {
-            path: weights.display_path(),
-            source,
-        })
+        load_tower(weights, dtype, device, Self::new)
     }
 
     /// The pooling position of each row: the first EOT token (the argmax id for legacy configs

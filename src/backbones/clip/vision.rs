@@ -4,7 +4,7 @@
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::{var_builder, ClipConfig, ClipVisionConfig, EncoderLayer};
+use super::{load_tower, ClipConfig, ClipVisionConfig, EncoderLayer};
 use crate::backbones::{grid_for, Backbone, Features, LoadError, Weights};
 use crate::nn::interp::{self, Filter, Scale};
 use crate::nn::norm::LayerNorm;
@@ -85,12 +85,7 @@ impl ClipVision {
         dtype: DType,
         device: &Device,
     ) -> std::result::Result<Self, LoadError> {
-        let cfg = ClipConfig::load(weights)?;
-        let vb = var_builder(weights, dtype, device)?;
-        Self::new(&cfg, vb).map_err(|source| LoadError::Model {
-            path: weights.display_path(),
-            source,
-        })
+        load_tower(weights, dtype, device, Self::new)
     }
 
     fn position_embeddings_for(&self, h: usize, w: usize, grid: (usize, usize)) -> Result<Tensor> {
