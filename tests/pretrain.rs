@@ -241,6 +241,24 @@ fn cpu_config_learns_on_synth_scenes() {
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     };
+    // `storm cache` builds the cache explicitly; a second run finds everything there.
+    for want in ["200 images (200 computed now", "200 images (0 computed now"] {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_storm"))
+            .args([
+                "cache",
+                "--config",
+                "configs/pretrain-cpu.toml",
+                "--data",
+                &s(&data),
+                "--quiet",
+            ])
+            .env("STORM_CACHE", root.join("cache"))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let out = String::from_utf8_lossy(&o.stdout);
+        assert!(out.contains(want), "{out}");
+    }
     run(&root.join("untrained"), Some("0"));
     run(&root.join("trained"), None);
     let untrained = last_json(&root.join("untrained/metrics.jsonl"), "val_fg_ari");

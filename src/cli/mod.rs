@@ -2,6 +2,7 @@
 //! and writes its outputs atomically. The only users of clap and anyhow.
 
 mod bench;
+mod cache;
 mod collect;
 mod data;
 mod discover;
@@ -52,6 +53,8 @@ pub enum Command {
     Synth(synth::Args),
     /// Stage 1: pretrain the STORM slot module on frozen features (COCO / VG-COCO).
     Pretrain(pretrain::Args),
+    /// Build the frozen-feature cache of a stage-1 config without training.
+    Cache(cache::Args),
     /// Object discovery with a trained module: metrics JSON, a Table-I Markdown table, overlays.
     Discover(discover::Args),
     /// Scripted-expert demonstrations (MetaWorld) into an episode dataset.
@@ -76,6 +79,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Data(a) => data::run(a, cli.python_venv.as_deref()),
         Command::Synth(a) => synth::run(a),
         Command::Pretrain(a) => pretrain::run(a, &device),
+        Command::Cache(a) => cache::run(a, &device),
         Command::Discover(a) => discover::run(a, &device),
         Command::Collect(a) => collect::run(a, cli.python_venv.as_deref()),
         Command::Nouns(a) => nouns::run(a, cli.python_venv.as_deref()),

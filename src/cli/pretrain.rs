@@ -7,7 +7,7 @@ use candle_core::Device;
 
 use crate::checkpoint::RunDir;
 use crate::data::{Dataset, Format};
-use crate::train::pretrain::{self, DatasetFormat, PretrainConfig, PretrainOptions, Scene};
+use crate::train::pretrain::{self, DatasetFormat, Frozen, PretrainConfig, PretrainOptions, Scene};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -73,14 +73,19 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     let ann = cfg.data.ann.as_ref().map(|a| args.data.join(a));
     let ds = open_dataset(cfg.data.format, &args.data, ann.as_deref())
         .with_context(|| format!("opening the dataset in {}", args.data.display()))?;
-    let scenes = ds.iter().collect::<Result<Vec<_>, _>>()?;
-    let (train, val) = pretrain::split_scenes(scenes, &cfg.data);
+    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
+    let mut frozen = Frozen::open(&cfg, &cache_root, device).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (train, val) = pretrain::load_cached(
+        &mut frozen,
+        &cfg,
+        ds.len(),
+        |i| ds.record(i),
+        device,
+        args.quiet,
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
     let train: Vec<&Scene> = train.iter().collect();
     let val: Vec<&Scene> = val.iter().collect();
-    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
-    let all: Vec<&Scene> = train.iter().chain(val.iter()).copied().collect();
-    let frozen = pretrain::prepare_frozen(&cfg, &all, &cache_root, device, args.quiet)
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
     frozen
         .models
         .resolve_slots(&mut cfg.slots)

@@ -154,6 +154,81 @@ pub struct Frozen {
     pub text_cache: FeatureCache,
 }
 
+impl Frozen {
+    /// Load the frozen models and open their caches under `cache_root`.
+    pub fn open(cfg: &PretrainConfig, cache_root: &Path, device: &Device) -> Result<Self> {
+        let models = FrozenModels::load(&cfg.models, device)?;
+        let m = &cfg.models;
+        let key = serde_json::json!({
+            "kind": "stage1-features",
+            "dinov2": models.dinov2_weights.fingerprint()?, "clip": models.clip_weights.fingerprint()?,
+            "image_size": m.image_size, "clip_size": models.clip_size, "dense": m.dense, "pos_interp": m.pos_interp,
+            "dinov2_layer": "last-block-no-final-norm",
+        });
+        let feature_cache = FeatureCache::open(cache_root, &key)?;
+        let text_key = serde_json::json!({"kind": "clip-text", "clip": models.clip_weights.fingerprint()?,
+            "tokenizer": models.tokenizer_path.display().to_string()});
+        let text_cache = FeatureCache::open(cache_root, &text_key)?;
+        Ok(Self {
+            models,
+            feature_cache,
+            text_cache,
+        })
+    }
+
+    /// Compute and store what `scenes` still miss: image features `feature_batch` images at a
+    /// time, and the text embedding of every noun. Returns the number of images computed.
+    pub fn fill(
+        &mut self,
+        scenes: &[&Scene],
+        feature_batch: usize,
+        device: &Device,
+        mut progress: impl FnMut(usize),
+    ) -> Result<usize> {
+        let by_id: HashMap<&str, &Scene> = scenes.iter().map(|s| (s.id.as_str(), *s)).collect();
+        let ids: Vec<String> = scenes.iter().map(|s| s.id.clone()).collect();
+        let models = &self.models;
+        let n = self.feature_cache.fill(
+            &ids,
+            feature_batch,
+            |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
+                let images: Vec<&RgbImage> =
+                    chunk.iter().map(|id| &by_id[id.as_str()].image).collect();
+                let dino = models.dinov2_features(&images, device)?;
+                let clip = models.clip_features(&images, device)?;
+                (0..chunk.len())
+                    .map(|i| {
+                        Ok(HashMap::from([
+                            ("dinov2".to_string(), dino.get(i)?),
+                            ("clip".to_string(), clip.get(i)?),
+                        ]))
+                    })
+                    .collect()
+            },
+            &mut progress,
+        )?;
+        let mut nouns: Vec<String> = scenes
+            .iter()
+            .flat_map(|s| s.names.iter().filter(|n| *n != FREE_NAME).cloned())
+            .collect();
+        nouns.sort();
+        nouns.dedup();
+        self.text_cache.fill(
+            &nouns,
+            64,
+            |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
+                let texts: Vec<&str> = chunk.iter().map(String::as_str).collect();
+                let embeds = models.text_embeddings(&texts)?;
+                (0..chunk.len())
+                    .map(|i| Ok(HashMap::from([("embeds".to_string(), embeds.get(i)?)])))
+                    .collect()
+            },
+            |_| {},
+        )?;
+        Ok(n)
+    }
+}
+
 /// Load the frozen models, open the caches under `cache_root`, and fill them for `scenes`.
 pub fn prepare_frozen(
     cfg: &PretrainConfig,
@@ -162,69 +237,69 @@ pub fn prepare_frozen(
     device: &Device,
     quiet: bool,
 ) -> Result<Frozen> {
-    let models = FrozenModels::load(&cfg.models, device)?;
-    let m = &cfg.models;
-    let key = serde_json::json!({
-        "kind": "stage1-features",
-        "dinov2": models.dinov2_weights.fingerprint()?, "clip": models.clip_weights.fingerprint()?,
-        "image_size": m.image_size, "clip_size": models.clip_size, "dense": m.dense, "pos_interp": m.pos_interp,
-        "dinov2_layer": "last-block-no-final-norm",
-    });
-    let mut feature_cache = FeatureCache::open(cache_root, &key)?;
-    let text_key = serde_json::json!({"kind": "clip-text", "clip": models.clip_weights.fingerprint()?,
-        "tokenizer": models.tokenizer_path.display().to_string()});
-    let mut text_cache = FeatureCache::open(cache_root, &text_key)?;
-
-    let by_id: HashMap<&str, &Scene> = scenes.iter().map(|s| (s.id.as_str(), *s)).collect();
+    let mut frozen = Frozen::open(cfg, cache_root, device)?;
     let ids: Vec<String> = scenes.iter().map(|s| s.id.clone()).collect();
-    let todo = feature_cache.missing(&ids).len();
-    let bar = crate::util::progress::bar(todo as u64, "caching frozen features");
-    if quiet || todo == 0 {
+    let bar = crate::util::progress::bar(
+        frozen.feature_cache.missing(&ids).len() as u64,
+        "caching frozen features",
+    );
+    if quiet {
         bar.finish_and_clear();
     }
-    feature_cache.fill(
-        &ids,
-        m.feature_batch,
-        |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
-            let images: Vec<&RgbImage> = chunk.iter().map(|id| &by_id[id.as_str()].image).collect();
-            let dino = models.dinov2_features(&images, device)?;
-            let clip = models.clip_features(&images, device)?;
-            (0..chunk.len())
-                .map(|i| {
-                    Ok(HashMap::from([
-                        ("dinov2".to_string(), dino.get(i)?),
-                        ("clip".to_string(), clip.get(i)?),
-                    ]))
-                })
-                .collect()
-        },
-        |n| bar.inc(n as u64),
-    )?;
+    frozen.fill(scenes, cfg.models.feature_batch, device, |n| {
+        bar.inc(n as u64)
+    })?;
     bar.finish_and_clear();
+    Ok(frozen)
+}
 
-    let mut nouns: Vec<String> = scenes
-        .iter()
-        .flat_map(|s| s.names.iter().filter(|n| *n != FREE_NAME).cloned())
-        .collect();
-    nouns.sort();
-    nouns.dedup();
-    text_cache.fill(
-        &nouns,
-        64,
-        |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
-            let texts: Vec<&str> = chunk.iter().map(String::as_str).collect();
-            let embeds = models.text_embeddings(&texts)?;
-            (0..chunk.len())
-                .map(|i| Ok(HashMap::from([("embeds".to_string(), embeds.get(i)?)])))
-                .collect()
-        },
-        |_| {},
-    )?;
-    Ok(Frozen {
-        models,
-        feature_cache,
-        text_cache,
-    })
+/// Read a dataset for stage 1 without holding every image: records are read in chunks, their
+/// features cached as they go, and only the held-out ones (`val_images`, the last in the dataset's
+/// order) keep their pixels and masks; training records keep their id and nouns, which is all a
+/// training step reads once the features are cached.
+pub fn load_cached(
+    frozen: &mut Frozen,
+    cfg: &PretrainConfig,
+    len: usize,
+    mut record: impl FnMut(usize) -> std::result::Result<Scene, crate::data::DataError>,
+    device: &Device,
+    quiet: bool,
+) -> Result<(Vec<Scene>, Vec<Scene>)> {
+    let n_val = cfg.data.val_images.min(len);
+    let n_train = cfg
+        .data
+        .max_images
+        .map_or(len - n_val, |m| m.min(len - n_val));
+    let bar = crate::util::progress::bar((n_train + n_val) as u64, "reading and caching");
+    if quiet {
+        bar.finish_and_clear();
+    }
+    let wanted: Vec<usize> = (0..n_train).chain(len - n_val..len).collect();
+    let (mut train, mut val) = (Vec::with_capacity(n_train), Vec::with_capacity(n_val));
+    for chunk in wanted.chunks(cfg.models.feature_batch.max(1) * 8) {
+        let recs = chunk
+            .iter()
+            .map(|&i| record(i))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let refs: Vec<&Scene> = recs.iter().collect();
+        frozen.fill(&refs, cfg.models.feature_batch, device, |_| {})?;
+        bar.inc(recs.len() as u64);
+        for (&i, mut rec) in chunk.iter().zip(recs) {
+            if i >= len - n_val {
+                val.push(rec);
+            } else {
+                rec.image = RgbImage {
+                    width: rec.image.width,
+                    height: rec.image.height,
+                    data: Vec::new(),
+                };
+                rec.masks.clear();
+                train.push(rec);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    Ok((train, val))
 }
 
 /// A batch of cached inputs.
