@@ -1,0 +1,120 @@
+//! The dataset readers feeding the metric engine, as `storm discover` does: VOC void pixels and
+//! COCO crowd regions are left out of every metric, and crowds are not objects.
+
+mod common;
+
+use common::fixture;
+use storm::data::{Dataset, Format, ImageRecord};
+use storm::eval::discovery::{gt_image, GtImage, Protocol};
+use storm::eval::{GtMasks, MetricAccumulator, MetricConfig, SoftMasks};
+
+/// One-hot "soft" masks on the GT grid: pixel p goes to slot `label(p)`.
+fn one_hot(gt: &GtImage, k: usize, label: impl Fn(usize) -> usize) -> Vec<f32> {
+    let n = gt.height * gt.width;
+    let mut m = vec![0f32; k * n];
+    for p in 0..n {
+        m[label(p) * n + p] = 1.0;
+    }
+    m
+}
+
+/// The GT instance of each pixel (first covering one), if any.
+fn instance_of(gt: &GtImage, p: usize) -> Option<usize> {
+    let n = gt.height * gt.width;
+    (0..gt.classes.len()).find(|&c| gt.instances[c * n + p] != 0)
+}
+
+fn score(gt: &GtImage, k: usize, masks: &[f32]) -> storm::eval::ImageScores {
+    let c = gt.classes.len();
+    let pred = SoftMasks::new("pred_masks", masks, &[1, k, gt.height, gt.width]).unwrap();
+    let ig = [1, 1, gt.height, gt.width];
+    let g = GtMasks::new(
+        &gt.instances,
+        &[1, c, gt.height, gt.width],
+        &gt.classes,
+        &[1, c],
+        Some((&gt.ignore, &ig)),
+    )
+    .unwrap();
+    let mut acc = MetricAccumulator::new(MetricConfig::default());
+    acc.update(&pred, &g).unwrap();
+    acc.images()[0]
+}
+
+/// A perfect prediction, with the ignored pixels sent to slot `ignored_slot`: the scores must
+/// not depend on where ignored pixels go.
+fn check_ignored_pixels_do_not_count(rec: &ImageRecord) -> usize {
+    let gt = gt_image(rec, Protocol::Full, 320);
+    let c = gt.classes.len();
+    let k = c + 2;
+    let label = |ignored_slot: usize, p: usize| {
+        if gt.ignore[p] != 0 {
+            ignored_slot
+        } else {
+            instance_of(&gt, p).unwrap_or(c)
+        }
+    };
+    let a = score(&gt, k, &one_hot(&gt, k, |p| label(0, p)));
+    let b = score(&gt, k, &one_hot(&gt, k, |p| label(k - 1, p)));
+    assert_eq!(
+        a.fg_ari, b.fg_ari,
+        "{}: ignored pixels moved FG-ARI",
+        rec.id
+    );
+    assert_eq!(a.mbo_instance, b.mbo_instance, "{}", rec.id);
+    assert_eq!(a.mbo_class, b.mbo_class, "{}", rec.id);
+    if a.n_objects > 0 {
+        assert_eq!(a.fg_ari, Some(1.0), "{}: a perfect prediction", rec.id);
+    }
+    a.n_objects
+}
+
+#[test]
+fn voc_void_pixels_are_ignored() {
+    let ds = Dataset::open(Format::Voc, &fixture("voc-mini"), None).unwrap();
+    let mut void_images = 0;
+    for rec in ds.iter() {
+        let rec = rec.unwrap();
+        let gt = gt_image(&rec, Protocol::Full, 320);
+        assert_eq!(
+            gt.ignore.iter().filter(|&&v| v != 0).count(),
+            rec.ignore.area()
+        );
+        void_images += (rec.ignore.area() > 0) as usize;
+        let n = check_ignored_pixels_do_not_count(&rec);
+        assert_eq!(n, rec.masks.iter().filter(|m| m.area() > 0).count());
+    }
+    assert!(void_images > 0, "the fixture has void borders");
+}
+
+#[test]
+fn coco_crowds_are_ignored_and_not_objects() {
+    let ds = Dataset::open(Format::Coco, &fixture("coco-mini"), None).unwrap();
+    let ann: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(fixture("coco-mini/instances.json")).unwrap(),
+    )
+    .unwrap();
+    let mut crowd_images = 0;
+    for rec in ds.iter() {
+        let rec = rec.unwrap();
+        let id: u64 = rec.id.parse().unwrap();
+        let anns: Vec<&serde_json::Value> = ann["annotations"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|a| a["image_id"].as_u64() == Some(id))
+            .collect();
+        let crowds = anns
+            .iter()
+            .filter(|a| a["iscrowd"].as_u64() == Some(1))
+            .count();
+        crowd_images += (crowds > 0) as usize;
+        assert_eq!(
+            rec.masks.len(),
+            anns.len() - crowds,
+            "image {id}: crowds are not objects"
+        );
+        check_ignored_pixels_do_not_count(&rec);
+    }
+    assert_eq!(crowd_images, 2, "the fixture has two crowd regions");
+}
