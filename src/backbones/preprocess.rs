@@ -287,6 +287,45 @@ mod tests {
     }
 
     #[test]
+    fn reads_the_hub_preprocessor_configs() {
+        let dir = std::env::temp_dir().join(format!("storm-pre-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        // facebook/dinov2-base's file: BitImageProcessor, shortest_edge 256, crop 224, ImageNet.
+        std::fs::write(
+            dir.join("preprocessor_config.json"),
+            r#"{"crop_size": {"height": 224, "width": 224}, "do_center_crop": true, "do_normalize": true,
+               "do_rescale": true, "do_resize": true, "image_mean": [0.485, 0.456, 0.406],
+               "image_processor_type": "BitImageProcessor", "image_std": [0.229, 0.224, 0.225],
+               "resample": 3, "rescale_factor": 0.00392156862745098, "size": {"shortest_edge": 256}}"#,
+        )
+        .unwrap();
+        let p = Preprocess::from_checkpoint(&dir, Preprocess::clip_default()).unwrap();
+        assert_eq!(p, Preprocess::dinov2_default());
+        // openai/clip-vit-base-patch16's: crop_size and size as plain integers.
+        std::fs::write(
+            dir.join("preprocessor_config.json"),
+            r#"{"crop_size": 224, "do_center_crop": true, "do_normalize": true, "do_resize": true,
+               "image_mean": [0.48145466, 0.4578275, 0.40821073], "image_std": [0.26862954, 0.26130258, 0.27577711],
+               "resample": 3, "size": 224}"#,
+        )
+        .unwrap();
+        let p = Preprocess::from_checkpoint(&dir, Preprocess::dinov2_default()).unwrap();
+        assert_eq!(p, Preprocess::clip_default());
+        // Absent: the fallback.
+        std::fs::remove_file(dir.join("preprocessor_config.json")).unwrap();
+        assert_eq!(
+            Preprocess::from_checkpoint(&dir, Preprocess::clip_default()).unwrap(),
+            Preprocess::clip_default()
+        );
+        std::fs::write(dir.join("preprocessor_config.json"), "{not json").unwrap();
+        let err = Preprocess::from_checkpoint(&dir, Preprocess::clip_default())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("preprocessor_config.json"), "{err}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
     fn constant_image_normalises_to_constant() {
         let p = Preprocess::dinov2_default();
         let img = vec![128u8; 300 * 400 * 3];
