@@ -202,8 +202,8 @@ fn last_json(path: &std::path::Path, key: &str) -> serde_json::Value {
 
 /// configs/pretrain-cpu.toml on `storm synth` scenes with the tiny fixture backbones, through
 /// the real binary: the reconstruction loss falls and held-out FG-ARI beats the untrained module.
-/// Measured on this 2-core machine (README): FG-ARI 1.5 untrained vs 7.8 after 600 steps; the
-/// assertion asks for a 3-point margin. Random-weight backbones carry little object information,
+/// Measured on this 2-core machine (README): held-out FG-ARI 0.7 untrained vs 9.9 after 600
+/// steps; the assertion asks for a 3-point margin. Random-weight backbones carry little object information,
 /// so absolute values stay low.
 #[test]
 fn cpu_config_learns_on_synth_scenes() {
