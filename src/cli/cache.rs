@@ -4,11 +4,11 @@
 
 use std::path::PathBuf;
 
-use anyhow::{anyhow, Context, Result};
+use anyhow::{anyhow, Result};
 use candle_core::Device;
 
-use super::pretrain::{default_cache_dir, open_dataset};
-use crate::train::pretrain::{self, Frozen, PretrainConfig};
+use super::pretrain::open_and_cache;
+use crate::train::pretrain::PretrainConfig;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -26,21 +26,7 @@ pub struct Args {
 pub fn run(args: Args, device: &Device) -> Result<()> {
     let cfg: PretrainConfig = crate::util::config::load_toml(&args.config)?;
     cfg.validate().map_err(|e| anyhow!("{e}"))?;
-    let ann = cfg.data.ann.as_ref().map(|a| args.data.join(a));
-    let ds = open_dataset(cfg.data.format, &args.data, ann.as_deref())
-        .with_context(|| format!("opening the dataset in {}", args.data.display()))?;
-    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
-    let mut frozen = Frozen::open(&cfg, &cache_root, device).map_err(|e| anyhow!("{e}"))?;
-    let before = frozen.feature_cache.len();
-    let (train, val) = pretrain::load_cached(
-        &mut frozen,
-        &cfg,
-        ds.len(),
-        |i| ds.record(i),
-        device,
-        args.quiet,
-    )
-    .map_err(|e| anyhow!("{e}"))?;
+    let (frozen, before, train, val) = open_and_cache(&cfg, &args.data, device, args.quiet)?;
     println!(
         "cache {}: {} images ({} computed now, {} train + {} held out), {} nouns",
         frozen.feature_cache.dir().display(),

@@ -70,20 +70,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         cfg.optim.steps = s;
     }
     cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
-    let ann = cfg.data.ann.as_ref().map(|a| args.data.join(a));
-    let ds = open_dataset(cfg.data.format, &args.data, ann.as_deref())
-        .with_context(|| format!("opening the dataset in {}", args.data.display()))?;
-    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
-    let mut frozen = Frozen::open(&cfg, &cache_root, device).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let (train, val) = pretrain::load_cached(
-        &mut frozen,
-        &cfg,
-        ds.len(),
-        |i| ds.record(i),
-        device,
-        args.quiet,
-    )
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (frozen, _, train, val) = open_and_cache(&cfg, &args.data, device, args.quiet)?;
     let train: Vec<&Scene> = train.iter().collect();
     let val: Vec<&Scene> = val.iter().collect();
     frozen
@@ -131,6 +118,27 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         args.out.join("module.safetensors").display()
     );
     Ok(())
+}
+
+/// Open the dataset in `data` and the frozen models with their caches, read every record once and
+/// cache what is missing (shared by `storm pretrain` and `storm cache`). Also returns how many
+/// images were cached before.
+pub fn open_and_cache(
+    cfg: &PretrainConfig,
+    data: &std::path::Path,
+    device: &Device,
+    quiet: bool,
+) -> Result<(Frozen, usize, Vec<Scene>, Vec<Scene>)> {
+    let ann = cfg.data.ann.as_ref().map(|a| data.join(a));
+    let ds = open_dataset(cfg.data.format, data, ann.as_deref())
+        .with_context(|| format!("opening the dataset in {}", data.display()))?;
+    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
+    let mut frozen = Frozen::open(cfg, &cache_root, device).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let before = frozen.feature_cache.len();
+    let (train, val) =
+        pretrain::load_cached(&mut frozen, cfg, ds.len(), |i| ds.record(i), device, quiet)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok((frozen, before, train, val))
 }
 
 /// `$STORM_CACHE`, else `$XDG_CACHE_HOME/storm`, else `~/.cache/storm`.
