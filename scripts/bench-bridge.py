@@ -43,7 +43,7 @@ def main():
         env.reset(seed)
         t = time.perf_counter()
         while done < a.steps:
-            images, _state, _sim, _r, _success, truncated = env.step(env.expert_action())
+            images, _proprio, _state, _sim, _r, _success, truncated = env.step(env.expert_action())
             if images:
                 _ = render.oriented(images[0], env.orientations[0])  # the copy the Rust side makes
             done += 1

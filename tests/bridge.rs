@@ -358,6 +358,7 @@ with h5py.File(sys.argv[1], "w") as f:
     d.attrs["bddl_file_name"] = "KITCHEN_SCENE10_open_the_top_drawer_of_the_cabinet.bddl"
     d.attrs["num_demos"] = 2
     d.attrs["total"] = 2 * T
+    d.attrs["macros_image_convention"] = "opengl"
     for i in range(2):
         g = d.create_group(f"demo_{i}")
         g.attrs["num_samples"] = T
@@ -430,7 +431,8 @@ fn robomimic_hdf5_demos_import_into_episodes() {
     assert_eq!(ep.meta.success_step, Some(4));
     let img = ep.images("agentview").unwrap();
     assert_eq!(img.dims(), &[5, 4, 6, 3]);
-    // Rotated 180°: output pixel (r, c) is stored pixel (H-1-r, W-1-c).
+    // "opengl" files hold the bottom row first: output pixel (r, c) is stored pixel (H-1-r, c),
+    // the orientation of the live LIBERO env (a 180° turn would mirror the scene).
     let px: Vec<u8> = img
         .get(2)
         .unwrap()
@@ -440,7 +442,7 @@ fn robomimic_hdf5_demos_import_into_episodes() {
         .unwrap()
         .to_vec1()
         .unwrap();
-    assert_eq!(px, [120, 3, 5]);
+    assert_eq!(px, [120, 3, 0]);
     let wrist: Vec<u8> = ep
         .images("robot0_eye_in_hand")
         .unwrap()
@@ -452,7 +454,7 @@ fn robomimic_hdf5_demos_import_into_episodes() {
         .unwrap()
         .to_vec1()
         .unwrap();
-    assert_eq!(wrist, [121, 1, 1]);
+    assert_eq!(wrist, [121, 1, 6]);
     let state: Vec<Vec<f32>> = ep.proprio().unwrap().to_vec2().unwrap();
     assert_eq!(state[0], [1.5, 1.5, 1.5, 0.0, 0.0, 0.0, 1.0, 1.0]);
     let actions: Vec<Vec<f32>> = ep.actions().unwrap().to_vec2().unwrap();

@@ -249,3 +249,61 @@ fn nouns_and_doctor_commands() {
         assert!(text.contains(want), "{want} not in\n{text}");
     }
 }
+
+#[test]
+fn rollout_counts_expert_successes_and_logs_every_episode() {
+    let dir = tmp("rollout");
+    let log = dir.join("r.jsonl");
+    let o = storm()
+        .args([
+            "rollout",
+            "--task",
+            "reach-v3",
+            "--episodes",
+            "2",
+            "--policy",
+            "expert",
+            "--size",
+            "32",
+            "--log",
+        ])
+        .arg(&log)
+        .output()
+        .unwrap();
+    ok(&o);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("2/2 episodes succeeded"));
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    assert!(lines[..2].iter().all(|l| l["success"] == true));
+    assert_eq!(lines[2]["success_rate"], 1.0);
+    // The arm held still never reaches: the same protocol counts failures.
+    let out = dir.join("zero");
+    let o = storm()
+        .args([
+            "rollout",
+            "--task",
+            "reach-v3",
+            "--episodes",
+            "2",
+            "--policy",
+            "zero",
+            "--horizon",
+            "5",
+            "--size",
+            "32",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    ok(&o);
+    assert!(String::from_utf8_lossy(&o.stdout).contains("0/2 episodes succeeded"));
+    let store = EpisodeStore::open(&out).unwrap();
+    assert_eq!(store.len(), 2);
+    assert_eq!(store.load(1).unwrap().actions().unwrap().dims(), &[5, 4]);
+    let _ = std::fs::remove_dir_all(&dir);
+}

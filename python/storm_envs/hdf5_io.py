@@ -46,6 +46,13 @@ class RobomimicFile:
             self.instruction = " ".join(self.instruction)
         self.env_name = str(_attr(data.attrs, "env_name", ""))
         self.bddl = str(_attr(data.attrs, "bddl_file_name", ""))
+        # robosuite's macros.IMAGE_CONVENTION when the file was made: "opengl" frames are the raw
+        # bottom-up read-out (LIBERO's create_dataset.py); files without the attribute predate
+        # it and were written the same way.
+        self.image_convention = str(_attr(data.attrs, "macros_image_convention", "opengl"))
+        if self.image_convention not in ("opengl", "opencv"):
+            raise ValueError(f"{path}: data.attrs['macros_image_convention'] is "
+                             f"{self.image_convention!r}, expected 'opengl' or 'opencv'")
         first = data[self.demos[0]]["obs"]
         self.cameras = [c for c in CAMERAS if c in first]
         missing = [k for k in PROPRIO_KEYS if k not in first]
@@ -59,6 +66,7 @@ class RobomimicFile:
             "env_name": self.env_name,
             "bddl_file_name": self.bddl,
             "cameras": [CAMERAS[c] for c in self.cameras],
+            "image_convention": self.image_convention,
         }
 
     def demo(self, name):

@@ -18,6 +18,8 @@ from storm_envs import render as _render
 from storm_envs import shifts as _shifts
 
 HORIZON = 500  # MetaWorld's max_path_length; a 501st step raises ValueError
+# Proprioception: hand position (3) and gripper opening (1), obs[0:4], as LeRobot's agent_pos.
+PROPRIO_DIM = 4
 
 
 def task_names():
@@ -88,7 +90,8 @@ class MetaWorldEnv:
         d = self.env.data
         images = [self.renderer.render(d, c) for c in self.camera_ids] if self.renderer else []
         sim = np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel()])
-        return images, np.ascontiguousarray(obs, dtype=np.float64), sim
+        state = np.ascontiguousarray(obs, dtype=np.float64)
+        return images, state[:PROPRIO_DIM].copy(), state, sim
 
     def reset(self, seed, shift_kind="none", shift_level=""):
         if shift_kind == "texture" and self.scene.ensure_textures():
@@ -111,8 +114,8 @@ class MetaWorldEnv:
     def step(self, action):
         obs, reward, _terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
         self.last_obs = obs
-        images, state, sim = self._observe(obs)
-        return images, state, sim, float(reward), bool(info["success"] >= 1.0), bool(truncated)
+        images, proprio, state, sim = self._observe(obs)
+        return images, proprio, state, sim, float(reward), bool(info["success"] >= 1.0), bool(truncated)
 
     def expert_action(self):
         """The scripted expert's action for the current state (metaworld.policies)."""

@@ -37,7 +37,8 @@ pub struct ImportArgs {
     /// Task name (default: the file name without `_demo.hdf5`).
     #[arg(long)]
     pub task: Option<String>,
-    /// Keep robosuite's upside-down frames as stored instead of turning them upright.
+    /// Keep the frames as stored (robosuite's "opengl" files hold them upside down) instead of
+    /// turning them upright.
     #[arg(long)]
     pub as_stored: bool,
 }

@@ -12,6 +12,7 @@ mod eval_masks;
 mod features;
 mod nouns;
 mod pretrain;
+mod rollout;
 mod synth;
 
 use clap::{Parser, Subcommand};
@@ -59,6 +60,10 @@ pub enum Command {
     Discover(discover::Args),
     /// Scripted-expert demonstrations (MetaWorld) into an episode dataset.
     Collect(collect::Args),
+    /// Play episodes of one task with a fixed policy (expert, zero, random); success rate.
+    Rollout(rollout::Args),
+    /// List the tasks of a simulator (LIBERO: of one suite) with their instructions.
+    Tasks(rollout::TasksArgs),
     /// Nouns of an instruction (spaCy) plus "robot arm", one per line.
     Nouns(nouns::Args),
     /// Check the simulator stack: venv, versions, a headless render.
@@ -82,6 +87,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Cache(a) => cache::run(a, &device),
         Command::Discover(a) => discover::run(a, &device),
         Command::Collect(a) => collect::run(a, cli.python_venv.as_deref()),
+        Command::Rollout(a) => rollout::run(a, cli.python_venv.as_deref()),
+        Command::Tasks(a) => rollout::run_tasks(a, cli.python_venv.as_deref()),
         Command::Nouns(a) => nouns::run(a, cli.python_venv.as_deref()),
         Command::Doctor(a) => doctor::run(a, cli.python_venv.as_deref()),
     }

@@ -3,8 +3,9 @@
 //! (`python/storm_envs/hdf5_io.py`); the frames cross once, as the episode buffer is filled.
 //!
 //! Mapping: `obs/agentview_rgb` → `observation.images.agentview`, `obs/eye_in_hand_rgb` →
-//! `observation.images.robot0_eye_in_hand` (rotated 180° to upright by default, as LeRobot's
-//! LIBERO conversion does); `observation.state` = `ee_pos ‖ ee_ori ‖ gripper_states` (8-d, LeRobot's
+//! `observation.images.robot0_eye_in_hand` (turned upright by default: rows reversed for files
+//! in robosuite's "opengl" image convention, LIBERO's, as the live env does; copied for
+//! "opencv" files); `observation.state` = `ee_pos ‖ ee_ori ‖ gripper_states` (8-d, LeRobot's
 //! LIBERO state); `observation.environment_state` = every other low-dim `obs/*` key, sorted by name;
 //! `observation.sim_state` = `states`; `action` = `actions`; `next.reward` = `rewards`;
 //! `next.success` = `dones`; the instruction is `problem_info["language_instruction"]`.
@@ -27,7 +28,8 @@ pub const LIBERO_FPS: f32 = 20.0;
 pub struct ImportOptions {
     /// Task name for the episodes (default: the file name without `_demo.hdf5`).
     pub task: Option<String>,
-    /// Rotate images by 180° (robosuite frames are stored upside down).
+    /// Turn frames upright according to the file's `macros_image_convention` (robosuite's
+    /// "opengl" frames are stored bottom row first); false copies them as stored.
     pub upright: bool,
 }
 
@@ -82,10 +84,12 @@ pub fn import_robomimic(
         let demos: Vec<String> = item("demos")?.extract::<Vec<String>>().map_err(&err)?;
         let cameras: Vec<String> = item("cameras")?.extract::<Vec<String>>().map_err(&err)?;
         let instruction: String = item("instruction")?.extract::<String>().map_err(&err)?;
-        let orientation = if opts.upright {
-            Orientation::Rotate180
-        } else {
-            Orientation::FlipRows
+        let convention: String = item("image_convention")?
+            .extract::<String>()
+            .map_err(&err)?;
+        let orientation = match (opts.upright, convention.as_str()) {
+            (true, "opengl") => Orientation::FlipRows,
+            _ => Orientation::Upright,
         };
         let mut writer: Option<EpisodeWriter> = None;
         let mut frames = 0;

@@ -14,14 +14,14 @@
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
 
-use numpy::{PyArray1, PyReadonlyArray1, PyReadonlyArray3, PyUntypedArrayMethods};
+use numpy::PyReadonlyArray1;
 use pyo3::prelude::*;
-use pyo3::types::{PyList, PyTuple};
 use serde::{Deserialize, Serialize};
 
+use super::bridge::PyEnv;
 use super::python::{import, py_error, with_gil};
-use super::render::{orient_into, Orientation, RenderConfig};
-use super::{Env, EnvError, EpisodeSpec, Frame, Image, Observation, Step};
+use super::render::{Orientation, RenderConfig};
+use super::{Env, EnvError, EpisodeSpec, Observation, Step};
 
 /// MetaWorld's `max_path_length`: a 501st step raises inside MetaWorld.
 pub const MAX_HORIZON: usize = 500;
@@ -91,16 +91,9 @@ impl MetaWorldConfig {
 }
 
 pub struct MetaWorld {
-    obj: Py<PyAny>,
+    env: PyEnv,
     cfg: MetaWorldConfig,
-    instruction: Arc<str>,
-    orientations: Vec<Orientation>,
-    action_dim: usize,
     policy: String,
-    steps: usize,
-    success: bool,
-    in_episode: bool,
-    shift_params: serde_json::Value,
 }
 
 impl MetaWorld {
@@ -120,49 +113,23 @@ impl MetaWorld {
         with_gil(|py| {
             let err = |e: PyErr, what: &str| py_error(py, e, what, Some(task));
             let module = import(py, "storm_envs.metaworld_env")?;
-            let settings = pyo3::types::PyDict::new(py);
             let r = &cfg.render;
-            (|| -> PyResult<()> {
-                settings.set_item("shadows", r.shadows)?;
-                settings.set_item("msaa_samples", r.msaa_samples)?;
-                settings.set_item("reflection", r.reflection)?;
-                settings.set_item("skybox", r.skybox)?;
-                Ok(())
-            })()
-            .map_err(|e| err(e, "building render settings"))?;
+            let settings =
+                render_settings(py, r).map_err(|e| err(e, "building render settings"))?;
             let obj = module
                 .getattr("MetaWorldEnv")
                 .and_then(|c| c.call1((task, r.cameras.clone(), r.width, r.height, settings)))
                 .map_err(|e| err(e, "creating the MetaWorld env"))?;
-            let info = obj
-                .call_method0("info")
-                .map_err(|e| err(e, "reading env info"))?;
-            let get = |k: &str| info.get_item(k).map_err(|e| err(e, "reading env info"));
-            let orientations = get("orientations")?
-                .extract::<Vec<String>>()
-                .map_err(|e| err(e, "reading env info"))?
-                .iter()
-                .map(|s| s.parse())
-                .collect::<Result<Vec<Orientation>, _>>()?;
-            let action_dim: usize = get("action_dim")?
-                .extract::<usize>()
-                .map_err(|e| err(e, "reading env info"))?;
             let policy: String = obj
                 .getattr("policy")
                 .and_then(|p| p.get_type().qualname())
                 .map(|n| format!("metaworld.policies.{n}"))
                 .map_err(|e| err(e, "reading the expert's name"))?;
+            let env = PyEnv::new(py, obj, task, &r.cameras, instruction, cfg.horizon)?;
             Ok(Self {
-                obj: obj.unbind(),
+                env,
                 cfg: cfg.clone(),
-                instruction,
-                orientations,
-                action_dim,
                 policy,
-                steps: 0,
-                success: false,
-                in_episode: false,
-                shift_params: serde_json::Value::Null,
             })
         })
     }
@@ -173,7 +140,7 @@ impl MetaWorld {
 
     /// Orientation applied to each camera's frames (recorded with datasets).
     pub fn orientations(&self) -> &[Orientation] {
-        &self.orientations
+        self.env.orientations()
     }
 
     /// The scripted expert (`metaworld.policies`) for this task.
@@ -183,199 +150,65 @@ impl MetaWorld {
 
     /// The parameters the last reset's shift drew (JSON; `{}` for `none`).
     pub fn shift_params(&self) -> &serde_json::Value {
-        &self.shift_params
+        self.env.shift_params()
     }
 
     /// Steps taken since the last reset.
     pub fn steps(&self) -> usize {
-        self.steps
+        self.env.steps()
     }
 
     /// The scripted expert's action for the current state.
     pub fn expert_action(&self) -> Result<Vec<f32>, EnvError> {
-        self.require_episode()?;
+        self.env.require_episode()?;
         with_gil(|py| {
+            let task = Some(self.cfg.task.as_str());
             let a = self
-                .obj
+                .env
+                .obj()
                 .bind(py)
                 .call_method0("expert_action")
-                .map_err(|e| {
-                    py_error(py, e, "running the scripted expert", Some(&self.cfg.task))
-                })?;
-            let a: PyReadonlyArray1<f32> = a.extract::<PyReadonlyArray1<f32>>().map_err(|e| {
-                py_error(py, e, "reading the expert's action", Some(&self.cfg.task))
-            })?;
+                .map_err(|e| py_error(py, e, "running the scripted expert", task))?;
+            let a: PyReadonlyArray1<f32> = a
+                .extract::<PyReadonlyArray1<f32>>()
+                .map_err(|e| py_error(py, e, "reading the expert's action", task))?;
             Ok(a.as_array().to_vec())
         })
     }
+}
 
-    fn require_episode(&self) -> Result<(), EnvError> {
-        if self.in_episode {
-            Ok(())
-        } else {
-            Err(EnvError::Usage {
-                task: self.cfg.task.clone(),
-                message: "step before reset, or after the episode was done".into(),
-            })
-        }
-    }
-
-    /// (images, state, sim_state) from Python into a [`Frame`]: one copy per array.
-    fn frame(
-        &self,
-        py: Python<'_>,
-        images: &Bound<'_, PyAny>,
-        state: &Bound<'_, PyAny>,
-        sim: &Bound<'_, PyAny>,
-    ) -> Result<Frame, EnvError> {
-        let task = Some(self.cfg.task.as_str());
-        let bad = |e: PyErr| py_error(py, e, "reading the observation", task);
-        let images = images.cast::<PyList>().map_err(|e| bad(e.into()))?;
-        let mut out = Vec::with_capacity(images.len());
-        for (i, img) in images.iter().enumerate() {
-            let arr: PyReadonlyArray3<u8> = img.extract::<PyReadonlyArray3<u8>>().map_err(&bad)?;
-            let [h, w, c] = [arr.shape()[0], arr.shape()[1], arr.shape()[2]];
-            let raw = arr.as_slice().map_err(|e| EnvError::Python {
-                context: "reading a frame".into(),
-                task: task.map(str::to_string),
-                message: e.to_string(),
-                traceback: String::new(),
-            })?;
-            debug_assert_eq!(c, 3);
-            let mut rgb = Vec::new();
-            orient_into(raw, h, w, self.orientations[i], &mut rgb);
-            out.push(Image {
-                camera: self.cfg.render.cameras[i].clone(),
-                height: h,
-                width: w,
-                rgb,
-            });
-        }
-        let state: PyReadonlyArray1<f64> =
-            state.extract::<PyReadonlyArray1<f64>>().map_err(&bad)?;
-        let state = state.as_array().to_vec();
-        let sim: PyReadonlyArray1<f64> = sim.extract::<PyReadonlyArray1<f64>>().map_err(bad)?;
-        let proprio = state.iter().take(PROPRIO_DIM).map(|&x| x as f32).collect();
-        Ok(Frame {
-            images: out,
-            proprio,
-            state,
-            sim_state: sim.as_array().to_vec(),
-        })
-    }
-
-    fn observation(&self, frame: Frame) -> Observation {
-        Observation {
-            frame,
-            instruction: self.instruction.clone(),
-        }
-    }
+/// The render recipe as the Python renderer takes it (render.py `prepare_model`).
+pub(crate) fn render_settings<'py>(
+    py: Python<'py>,
+    r: &RenderConfig,
+) -> PyResult<Bound<'py, pyo3::types::PyDict>> {
+    let settings = pyo3::types::PyDict::new(py);
+    settings.set_item("shadows", r.shadows)?;
+    settings.set_item("msaa_samples", r.msaa_samples)?;
+    settings.set_item("reflection", r.reflection)?;
+    settings.set_item("skybox", r.skybox)?;
+    Ok(settings)
 }
 
 impl Env for MetaWorld {
     fn reset(&mut self, spec: &EpisodeSpec) -> Result<Observation, EnvError> {
-        let (kind, level) = spec.shift.parts();
-        let (frame, params) = with_gil(|py| {
-            let task = Some(self.cfg.task.as_str());
-            let env = self.obj.bind(py);
-            let r = env
-                .call_method1("reset", (spec.seed, kind, level))
-                .map_err(|e| {
-                    py_error(
-                        py,
-                        e,
-                        &format!("reset(seed={}, shift={})", spec.seed, spec.shift),
-                        task,
-                    )
-                })?;
-            let t = r
-                .cast::<PyTuple>()
-                .map_err(|e| py_error(py, e.into(), "reading reset()", task))?;
-            let item = |i| {
-                t.get_item(i)
-                    .map_err(|e| py_error(py, e, "reading reset()", task))
-            };
-            let frame = self.frame(py, &item(0)?, &item(1)?, &item(2)?)?;
-            let params = py
-                .import("json")
-                .and_then(|j| j.call_method1("dumps", (env.getattr("shift_params")?,)))
-                .and_then(|s| s.extract::<String>())
-                .map_err(|e| py_error(py, e, "reading the shift parameters", task))?;
-            Ok::<_, EnvError>((frame, params))
-        })?;
-        self.shift_params = serde_json::from_str(&params).map_err(|e| EnvError::Invalid {
-            what: "shift parameters",
-            value: params.clone(),
-            message: e.to_string(),
-        })?;
-        self.steps = 0;
-        self.success = false;
-        self.in_episode = true;
-        Ok(self.observation(frame))
+        self.env.reset(spec)
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
-        if action.len() != self.action_dim {
-            return Err(EnvError::ActionSize {
-                task: self.cfg.task.clone(),
-                expected: self.action_dim,
-                got: action.len(),
-            });
-        }
-        self.require_episode()?;
-        let (frame, reward, success_now) = with_gil(|py| {
-            let task = Some(self.cfg.task.as_str());
-            let a = PyArray1::from_slice(py, action);
-            let r = self
-                .obj
-                .bind(py)
-                .call_method1("step", (a,))
-                .map_err(|e| py_error(py, e, &format!("step {}", self.steps), task))?;
-            let t = r
-                .cast::<PyTuple>()
-                .map_err(|e| py_error(py, e.into(), "reading step()", task))?;
-            let item = |i| {
-                t.get_item(i)
-                    .map_err(|e| py_error(py, e, "reading step()", task))
-            };
-            let frame = self.frame(py, &item(0)?, &item(1)?, &item(2)?)?;
-            let reward: f64 = item(3)?
-                .extract::<f64>()
-                .map_err(|e| py_error(py, e, "reading step()", task))?;
-            let success: bool = item(4)?
-                .extract::<bool>()
-                .map_err(|e| py_error(py, e, "reading step()", task))?;
-            Ok::<_, EnvError>((frame, reward as f32, success))
-        })?;
-        self.steps += 1;
-        self.success |= success_now;
-        let done = self.steps >= self.cfg.horizon;
-        if done {
-            self.in_episode = false;
-        }
-        Ok(Step {
-            observation: self.observation(frame),
-            reward,
-            success: self.success,
-            success_now,
-            done,
-        })
+        self.env.step(action)
     }
 
     fn instruction(&self) -> &str {
-        &self.instruction
+        self.env.instruction()
     }
 
     fn action_dim(&self) -> usize {
-        self.action_dim
+        self.env.action_dim()
     }
 
     fn close(&mut self) {
-        self.in_episode = false;
-        with_gil(|py| {
-            // Closing twice is harmless on the Python side; a failure here has nothing to save.
-            let _ = self.obj.bind(py).call_method0("close");
-        });
+        self.env.close();
     }
 }
 

@@ -10,11 +10,15 @@
 //! | [`python`] | interpreter start-up (venv, `MUJOCO_GL` first), embedded modules, PyErr → [`EnvError`] |
 //! | [`render`] | [`RenderConfig`] (camera, size, shadow/MSAA recipe), the orientation copy |
 //! | [`shifts`] | [`Shift`]: lighting / texture / distractors levels, parsed and recorded |
+//! | [`bridge`] | the reset/step protocol of every Python env, read into [`Frame`]s; horizon, latched success |
 //! | [`metaworld`] | the MetaWorld v3 [`Env`] with real seeding, latched success, scripted expert |
+//! | [`libero`] | the LIBERO [`Env`] (5 suites, official init states, both cameras, `check_success`) |
 //! | [`nouns`] | spaCy nouns of an instruction + "robot arm" |
 //! | [`hdf5`] | LIBERO / robomimic HDF5 demonstrations → our episode format |
 
+pub mod bridge;
 pub mod hdf5;
+pub mod libero;
 pub mod metaworld;
 pub mod nouns;
 pub mod python;
@@ -25,6 +29,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 pub use crate::data::episodes::{Frame, Image};
+pub use libero::{Libero, LiberoConfig};
 pub use metaworld::{MetaWorld, MetaWorldConfig};
 pub use render::{Orientation, RenderConfig};
 pub use shifts::Shift;

@@ -47,6 +47,10 @@ const MODULES: &[(&str, &str)] = &[
         include_str!("../../python/storm_envs/metaworld_env.py"),
     ),
     (
+        "storm_envs.libero_env",
+        include_str!("../../python/storm_envs/libero_env.py"),
+    ),
+    (
         "storm_envs.nouns",
         include_str!("../../python/storm_envs/nouns.py"),
     ),

@@ -90,9 +90,12 @@ pub enum Orientation {
     /// Reverse each row instead: MetaWorld's corner cameras are mounted upside down, so the
     /// bottom-up read-out *plus* their 180° rotation leaves only a left-right mirror to undo.
     FlipCols,
-    /// Rotate by 180°: robosuite/LIBERO frames as stored in their HDF5 files (OpenGL's
-    /// bottom-up rows, and mirrored), which LeRobot's LIBERO conversion also flips on both axes.
+    /// Rotate by 180°: what OpenVLA's and LeRobot's LIBERO conversions apply. For robosuite's
+    /// cameras that gives a left-right mirror of the scene (rendered text reads backwards), so
+    /// no storm reader uses it by default; kept for matching such datasets.
     Rotate180,
+    /// Already upright (robosuite's "opencv" image convention): copied as is.
+    Upright,
 }
 
 impl std::str::FromStr for Orientation {
@@ -102,10 +105,11 @@ impl std::str::FromStr for Orientation {
             "flip-rows" => Ok(Self::FlipRows),
             "flip-cols" => Ok(Self::FlipCols),
             "rotate-180" => Ok(Self::Rotate180),
+            "upright" => Ok(Self::Upright),
             _ => Err(EnvError::Invalid {
                 what: "orientation",
                 value: s.into(),
-                message: "expected flip-rows, flip-cols or rotate-180".into(),
+                message: "expected flip-rows, flip-cols, rotate-180 or upright".into(),
             }),
         }
     }
@@ -135,6 +139,7 @@ pub fn orient_into(raw: &[u8], height: usize, width: usize, how: Orientation, ou
                 out.extend_from_slice(px);
             }
         }
+        Orientation::Upright => out.extend_from_slice(raw),
     }
 }
 

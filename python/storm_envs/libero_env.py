@@ -1,0 +1,263 @@
+"""One LIBERO task (robosuite 1.4 OffScreenRenderEnv), driven step by step from Rust
+(storm::envs::libero). Installed by scripts/setup-libero.sh into a venv of its own.
+
+Three things differ from using `libero.libero.benchmark` directly, each for a reason:
+
+- The suites' task lists are read from LIBERO's own `benchmark/libero_suite_task_map.py`, loaded
+  as a file: importing the `benchmark` package imports torch (a 5 GB CUDA wheel on PyPI) only to
+  `torch.load` the init-state files. Task order is LIBERO's default (`task_order_index=0`, the
+  listed order), which is the order of its published results.
+- The init-state files (`init_files/<suite>/<task>.pruned_init`) are torch's zip format around a
+  pickled float64 numpy array (50 states per task). `load_init_states` reads that pickle with an
+  unpickler that admits numpy's array reconstruction only; scripts/check-libero-init-states.py
+  compares it with `torch.load` on every file where torch is installed.
+- LIBERO's first import asks on stdin for a dataset folder unless `config.yaml` exists. The
+  setup script writes one inside the venv (`<venv>/libero-config`) and this module points
+  `LIBERO_CONFIG_PATH` there before importing libero (a user's own setting wins), and fails
+  with a message rather than waiting on a prompt.
+
+Episodes follow LIBERO's evaluation (`libero/lifelong/metric.py`): `env.seed`, `reset()`,
+`set_init_state(init_states[k])`, then a few zero-action settle steps (objects drop onto the
+table), then the policy. Init state k = seed mod the number of states, so 50 seeds visit each
+official init state once; the seed also fixes the fixtures' placement, which the init states
+leave to LIBERO's sampler (see `reset`). Success is `check_success()` (every goal predicate of the BDDL file).
+
+Frames are robosuite's raw OpenGL read-out (bottom row first, `macros.IMAGE_CONVENTION` =
+"opengl"); reversing the rows is the upright image (verified on rendered text, see
+src/envs/libero.rs). The Rust side does that during its one copy.
+"""
+
+import importlib.util
+import io
+import os
+import pickle
+import sys
+import zipfile
+
+import numpy as np
+
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+CAMERAS = ("agentview", "robot0_eye_in_hand")
+ACTION_DIM = 7  # OSC_POSE end-effector delta (6) + gripper (1), each in [-1, 1]
+# Proprioception as in LeRobot's LIBERO datasets and our HDF5 import: eef position (3),
+# eef orientation as axis-angle (3), gripper finger positions (2).
+PROPRIO_DIM = 8
+# Full robot state, fixed order (recorded per dataset).
+STATE_KEYS = ("robot0_joint_pos", "robot0_joint_vel", "robot0_eef_pos", "robot0_eef_quat",
+              "robot0_gripper_qpos", "robot0_gripper_qvel")
+
+
+def _ensure_config():
+    if "LIBERO_CONFIG_PATH" not in os.environ:
+        # Rust sets sys.executable to <venv>/bin/python (storm::envs::python).
+        venv = os.path.dirname(os.path.dirname(os.path.abspath(sys.executable)))
+        os.environ["LIBERO_CONFIG_PATH"] = os.path.join(venv, "libero-config")
+    cfg = os.path.join(os.environ["LIBERO_CONFIG_PATH"], "config.yaml")
+    if not os.path.isfile(cfg):
+        raise FileNotFoundError(
+            f"LIBERO config {cfg} does not exist; run scripts/setup-libero.sh (or set "
+            "LIBERO_CONFIG_PATH to a folder with LIBERO's config.yaml)")
+    return cfg
+
+
+def _libero_root():
+    spec = importlib.util.find_spec("libero")
+    if spec is None or not spec.submodule_search_locations:
+        raise ModuleNotFoundError(
+            "no `libero` package in this venv; run scripts/setup-libero.sh and pass its venv "
+            "(--python-venv .venv-libero)")
+    return os.path.join(list(spec.submodule_search_locations)[0], "libero")
+
+
+def _paths():
+    _ensure_config()
+    from libero.libero import get_libero_path
+
+    return get_libero_path("bddl_files"), get_libero_path("init_states")
+
+
+_TASK_MAP = None
+
+
+def task_map():
+    """{suite: [task name, ...]} from LIBERO's libero_suite_task_map.py, without torch."""
+    global _TASK_MAP
+    if _TASK_MAP is None:
+        path = os.path.join(_libero_root(), "benchmark", "libero_suite_task_map.py")
+        spec = importlib.util.spec_from_file_location("_libero_suite_task_map", path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        _TASK_MAP = {s: list(module.libero_task_map[s]) for s in SUITES}
+    return _TASK_MAP
+
+
+def suite_tasks(suite):
+    tasks = task_map()
+    if suite not in tasks:
+        raise ValueError(f"unknown LIBERO suite {suite!r}; known: {', '.join(SUITES)}")
+    return tasks[suite]
+
+
+def resolve_task(suite, task):
+    """A task given by index ("3") or by name -> (index, name)."""
+    names = suite_tasks(suite)
+    if str(task).isdigit():
+        i = int(task)
+        if i >= len(names):
+            raise ValueError(f"{suite} has {len(names)} tasks (0..{len(names) - 1}); got index {i}")
+        return i, names[i]
+    if task not in names:
+        raise ValueError(f"unknown {suite} task {task!r}; known: {', '.join(names)}")
+    return names.index(task), task
+
+
+def task_files(suite, name):
+    bddl_dir, init_dir = _paths()
+    return (os.path.join(bddl_dir, suite, name + ".bddl"),
+            os.path.join(init_dir, suite, name + ".pruned_init"))
+
+
+def instruction(bddl_file):
+    """The task's language instruction as the env reports it (the BDDL `(:language ...)`)."""
+    from libero.libero.envs import bddl_utils
+
+    return bddl_utils.get_problem_info(bddl_file)["language_instruction"]
+
+
+def list_tasks(suite):
+    """[(index, name, instruction)] of one suite."""
+    out = []
+    for i, name in enumerate(suite_tasks(suite)):
+        out.append((i, name, instruction(task_files(suite, name)[0])))
+    return out
+
+
+class _NumpyOnly(pickle.Unpickler):
+    """The classes a torch-saved numpy array needs, and nothing else (no code runs)."""
+
+    ALLOWED = {
+        ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy", "ndarray"), ("numpy", "dtype"), ("_codecs", "encode"),
+    }
+
+    def find_class(self, module, name):
+        if (module, name) not in self.ALLOWED:
+            raise pickle.UnpicklingError(
+                f"{self.path}: unexpected object {module}.{name} in an init-state file "
+                "(expected a numpy array saved with torch.save)")
+        return super().find_class(module, name)
+
+
+def load_init_states(path):
+    """The (N, state size) float64 array in a LIBERO `.pruned_init` / `.init` file."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such init-state file")
+    if not zipfile.is_zipfile(path):
+        raise ValueError(f"{path}: not a torch zip archive (legacy torch.save format is not read)")
+    with zipfile.ZipFile(path) as z:
+        pkls = [n for n in z.namelist() if n.endswith("/data.pkl")]
+        if len(pkls) != 1:
+            raise ValueError(f"{path}: expected one */data.pkl member, found {pkls}")
+        unpickler = _NumpyOnly(io.BytesIO(z.read(pkls[0])))
+        unpickler.path = path
+        states = unpickler.load()
+    if not isinstance(states, np.ndarray) or states.ndim != 2:
+        raise ValueError(f"{path}: expected a 2-d array of MuJoCo states, got {type(states).__name__}")
+    return np.ascontiguousarray(states, dtype=np.float64)
+
+
+class LiberoEnv:
+    def __init__(self, suite, task, cameras, width, height, settle_steps, horizon):
+        _ensure_config()
+        from libero.libero.envs import OffScreenRenderEnv
+        from robosuite.utils import transform_utils
+
+        self.suite = suite
+        self.index, self.task = resolve_task(suite, task)
+        self.bddl_file, self.init_file = task_files(suite, self.task)
+        self.init_states = load_init_states(self.init_file)
+        unknown = [c for c in cameras if c not in CAMERAS]
+        if unknown:
+            raise ValueError(f"unknown camera(s) {unknown} for LIBERO; known: {', '.join(CAMERAS)}")
+        self.cameras = list(cameras)
+        self.width, self.height = int(width), int(height)
+        self.settle_steps = int(settle_steps)
+        self._quat2axisangle = transform_utils.quat2axisangle
+        # robosuite refuses steps past its own horizon; ours (plus the settle steps) ends first.
+        self.env = OffScreenRenderEnv(
+            bddl_file_name=self.bddl_file,
+            camera_names=self.cameras or ["agentview"],
+            camera_heights=self.height,
+            camera_widths=self.width,
+            use_camera_obs=bool(self.cameras),
+            horizon=int(horizon) + self.settle_steps + 1,
+        )
+        self.instruction = self.env.language_instruction
+        self.init_index = -1
+        self.shift_params = {}
+
+    def info(self):
+        return {
+            "suite": self.suite,
+            "task": self.task,
+            "task_index": self.index,
+            "instruction": self.instruction,
+            "cameras": self.cameras,
+            "orientations": ["flip-rows"] * len(self.cameras),
+            "action_dim": ACTION_DIM,
+            "proprio_dim": PROPRIO_DIM,
+            "init_states": int(self.init_states.shape[0]),
+            "sim_state_dim": int(self.init_states.shape[1]),
+            "bddl_file": self.bddl_file,
+            "init_file": self.init_file,
+            "fps": float(self.env.env.control_freq),
+        }
+
+    def _observe(self, obs):
+        images = [obs[c + "_image"] for c in self.cameras]
+        proprio = np.concatenate([obs["robot0_eef_pos"], self._quat2axisangle(obs["robot0_eef_quat"]),
+                                  obs["robot0_gripper_qpos"]]).astype(np.float64)
+        state = np.concatenate([np.asarray(obs[k], dtype=np.float64).ravel() for k in STATE_KEYS])
+        sim = np.asarray(self.env.get_sim_state(), dtype=np.float64)
+        return images, proprio, state, sim
+
+    def reset(self, seed, shift_kind="none", shift_level=""):
+        if shift_kind != "none":
+            raise ValueError(f"LIBERO has no {shift_kind!r} shift here (only MetaWorld shifts are implemented)")
+        # LIBERO's _load_model appends the articulated objects' open/close samplers to a list it
+        # never clears, and every reset reloads the model; so the k-th reset draws k extra
+        # numbers before placing the fixtures (which the init states do not cover: the cabinet
+        # of LIBERO-90 task 0 moves by ~1 cm between two resets with one seed). Emptying the
+        # list first leaves the samplers of the current model only (the duplicates set the same
+        # joints from the same ranges) and makes the scene a function of the seed.
+        self.env.env.object_property_initializers = []
+        self.env.seed(int(seed))
+        self.env.reset()
+        self.init_index = int(seed) % self.init_states.shape[0]
+        obs = self.env.set_init_state(self.init_states[self.init_index])
+        zero = np.zeros(ACTION_DIM)
+        for _ in range(self.settle_steps):
+            obs, _r, _d, _i = self.env.step(zero)
+        self.shift_params = {"init_state": self.init_index}
+        return self._observe(obs)
+
+    def step(self, action):
+        obs, reward, _done, _info = self.env.step(np.asarray(action, dtype=np.float64))
+        success = bool(self.env.check_success())
+        images, proprio, state, sim = self._observe(obs)
+        return images, proprio, state, sim, float(reward), success, False
+
+    def set_state(self, sim_state):
+        """Observe a flattened MuJoCo state (LIBERO's regenerate_obs_from_state) -> the
+        observation tuple + whether the goal holds."""
+        sim_state = np.asarray(sim_state, dtype=np.float64)
+        expected = self.init_states.shape[1]
+        if sim_state.shape != (expected,):
+            raise ValueError(f"{self.task}: a state has {expected} values, got {sim_state.shape[0]}")
+        obs = self.env.regenerate_obs_from_state(sim_state)
+        return (*self._observe(obs), bool(self.env.check_success()))
+
+    def close(self):
+        if self.env is not None:
+            self.env.close()
+            self.env = None

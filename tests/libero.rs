@@ -1,0 +1,264 @@
+//! LIBERO through the bridge, against the real LIBERO 0.1.1 / robosuite 1.4 (no mocks): suites,
+//! official init states, both cameras, `check_success`, errors, and `storm rollout` /
+//! `storm tasks` through the binary.
+//!
+//! Needs the venv from `scripts/setup-libero.sh` (./.venv-libero or $STORM_LIBERO_VENV).
+//! scripts/test.sh makes it and sets STORM_REQUIRE_LIBERO=1, so in CI a missing venv fails;
+//! elsewhere these tests say they are skipped and pass.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::sync::Mutex;
+
+use storm::data::episodes::EpisodeStore;
+use storm::envs::libero::{self, Libero, LiberoConfig};
+use storm::envs::{python, Env, EnvError, EpisodeSpec, Shift};
+
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn venv() -> Option<PathBuf> {
+    let v = std::env::var_os("STORM_LIBERO_VENV")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv-libero"));
+    if v.join("pyvenv.cfg").is_file() {
+        return Some(v);
+    }
+    assert!(
+        std::env::var_os("STORM_REQUIRE_LIBERO").is_none(),
+        "STORM_REQUIRE_LIBERO is set but {} is not a venv; run scripts/setup-libero.sh",
+        v.display()
+    );
+    eprintln!(
+        "skipped: no LIBERO venv at {} (scripts/setup-libero.sh)",
+        v.display()
+    );
+    None
+}
+
+fn spec(seed: u64) -> EpisodeSpec {
+    EpisodeSpec {
+        seed,
+        shift: Shift::None,
+    }
+}
+
+#[test]
+fn suites_init_states_cameras_and_success_are_libero_s_own() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(venv) = venv() else { return };
+    python::start(Some(&venv)).expect("LIBERO venv starts");
+
+    // Suites: LIBERO's own task lists and instructions.
+    let counts: Vec<usize> = libero::SUITES
+        .iter()
+        .map(|s| libero::tasks(s).unwrap().len())
+        .collect();
+    assert_eq!(counts, [10, 10, 10, 10, 90]);
+    let l90 = libero::tasks("libero_90").unwrap();
+    assert_eq!(
+        l90[0].name,
+        "KITCHEN_SCENE10_close_the_top_drawer_of_the_cabinet"
+    );
+    assert_eq!(l90[0].instruction, "close the top drawer of the cabinet");
+    assert_eq!(
+        libero::tasks("libero_10").unwrap()[0].name,
+        "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
+    );
+    let err = libero::tasks("libero_100").unwrap_err().to_string();
+    assert!(err.contains("unknown LIBERO suite"), "{err}");
+
+    // Official init states: 50 per task, each a flattened MuJoCo state.
+    let states = libero::init_states("libero_90", "0").unwrap();
+    assert_eq!(states.len(), 50);
+    assert!(states.iter().all(|s| s.len() == 77));
+    assert_ne!(states[0], states[1]);
+
+    // An env with both cameras and no settle steps, so the first observation *is* the init state.
+    let mut cfg = LiberoConfig::new("libero_90", "0", 64);
+    cfg.settle_steps = 0;
+    cfg.horizon = 4;
+    let mut env = Libero::new(&cfg).unwrap();
+    assert_eq!(env.instruction(), "close the top drawer of the cabinet");
+    assert_eq!(env.action_dim(), 7);
+    assert_eq!(env.init_state_count(), 50);
+    let obs = env.reset(&spec(53)).unwrap();
+    assert_eq!(env.init_index(), Some(3), "seed 53 -> init state 53 mod 50");
+    assert_eq!(obs.frame.sim_state, states[3]);
+    assert_eq!(obs.frame.images.len(), 2);
+    for (img, cam) in obs
+        .frame
+        .images
+        .iter()
+        .zip(["agentview", "robot0_eye_in_hand"])
+    {
+        assert_eq!((img.camera.as_str(), img.height, img.width), (cam, 64, 64));
+        assert_eq!(img.rgb.len(), 64 * 64 * 3);
+        let (lo, hi) = (img.rgb.iter().min(), img.rgb.iter().max());
+        assert!(hi > lo, "{cam}: blank frame");
+    }
+    assert_eq!(obs.frame.proprio.len(), libero::PROPRIO_DIM);
+    // Same seed, same episode: frames and state repeat exactly (also after another episode:
+    // the fixtures' placement follows the seed, see libero_env.reset).
+    env.reset(&spec(9)).unwrap();
+    let again = env.reset(&spec(53)).unwrap();
+    assert_eq!(again.frame.sim_state, obs.frame.sim_state);
+    for (a, b) in again.frame.images.iter().zip(&obs.frame.images) {
+        assert!(a.rgb == b.rgb, "{}: same seed, different frame", a.camera);
+    }
+    let other = env.reset(&spec(4)).unwrap();
+    assert_eq!(other.frame.sim_state, states[4]);
+
+    // Steps: zero actions leave the drawer open (no success); the horizon ends the episode.
+    for t in 0..4 {
+        let s = env.step(&[0.0; 7]).unwrap();
+        assert!(!s.success, "step {t}");
+        assert_eq!(s.done, t == 3);
+    }
+    let err = env.step(&[0.0; 7]).unwrap_err();
+    assert!(matches!(err, EnvError::Usage { .. }), "{err}");
+
+    // check_success through the bridge: close the drawer in the simulator state. Its joint
+    // (`wooden_cabinet_1_top_level`) is qpos 37, i.e. index 38 of the flattened state (time
+    // first); LIBERO counts it closed above 0.0 and the init states have it open (-0.16..-0.14).
+    let obs = env.reset(&spec(0)).unwrap();
+    let mut closed = obs.frame.sim_state.clone();
+    assert!(
+        (-0.16..=-0.14).contains(&closed[38]),
+        "drawer open at start: {}",
+        closed[38]
+    );
+    let (_, success) = env.set_sim_state(&obs.frame.sim_state).unwrap();
+    assert!(!success);
+    closed[38] = 0.004;
+    let (seen, success) = env.set_sim_state(&closed).unwrap();
+    assert!(success, "closed drawer satisfies the BDDL goal");
+    assert!((seen.frame.sim_state[38] - 0.004).abs() < 1e-12);
+    let s = env.step(&[0.0; 7]).unwrap();
+    assert!(
+        s.success_now && s.success,
+        "success is reported by step and latched"
+    );
+
+    // Errors: wrong action size; a Python exception (a state of the wrong size) with its message.
+    let err = env.step(&[0.0; 4]).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            EnvError::ActionSize {
+                expected: 7,
+                got: 4,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let err = env.set_sim_state(&[0.0; 5]).unwrap_err();
+    match &err {
+        EnvError::Python { message, task, .. } => {
+            assert!(message.contains("77 values, got 5"), "{message}");
+            assert_eq!(task.as_deref(), Some(env.task_name()));
+        }
+        other => panic!("expected a Python error, got {other}"),
+    }
+    env.close();
+
+    // Unknown tasks, by index and by name; a shift LIBERO does not have.
+    let err = Libero::new(&LiberoConfig::new("libero_90", "90", 64))
+        .err()
+        .expect("index out of range")
+        .to_string();
+    assert!(err.contains("libero_90 has 90 tasks"), "{err}");
+    let err = Libero::new(&LiberoConfig::new("libero_10", "open_the_fridge", 64))
+        .err()
+        .expect("unknown name")
+        .to_string();
+    assert!(
+        err.contains("unknown libero_10 task 'open_the_fridge'"),
+        "{err}"
+    );
+}
+
+#[test]
+fn rollout_and_tasks_run_from_the_cli() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(venv) = venv() else { return };
+    let dir = std::env::temp_dir().join(format!("storm-libero-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let storm = || {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_storm"));
+        c.arg("--python-venv").arg(&venv);
+        c
+    };
+    let o = storm()
+        .args(["tasks", "--env", "libero", "--suite", "libero_goal"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(text.lines().count(), 10, "{text}");
+    assert!(text.lines().all(|l| l.split('\t').count() == 3), "{text}");
+
+    let (out, log) = (dir.join("episodes"), dir.join("rollouts.jsonl"));
+    let o = storm()
+        .args([
+            "rollout",
+            "--env",
+            "libero",
+            "--suite",
+            "libero_90",
+            "--task",
+            "0",
+            "--episodes",
+            "2",
+            "--policy",
+            "random",
+            "--horizon",
+            "3",
+            "--size",
+            "32",
+            "--out",
+        ])
+        .arg(&out)
+        .arg("--log")
+        .arg(&log)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(stdout.contains("0/2 episodes succeeded"), "{stdout}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 3);
+    assert_eq!(lines[1]["params"]["init_state"], 1);
+    assert_eq!(lines[2]["success_rate"], 0.0);
+    let store = EpisodeStore::open(&out).unwrap();
+    assert_eq!(store.len(), 2);
+    assert_eq!(store.info.env, "libero");
+    let ep = store.load(0).unwrap();
+    assert_eq!(ep.images("agentview").unwrap().dims(), &[3, 32, 32, 3]);
+    assert_eq!(ep.actions().unwrap().dims(), &[3, 7]);
+    assert_eq!(ep.proprio().unwrap().dims(), &[3, 8]);
+
+    // LIBERO has no scripted expert: refused before any env is built.
+    let o = storm()
+        .args([
+            "rollout",
+            "--env",
+            "libero",
+            "--suite",
+            "libero_90",
+            "--task",
+            "0",
+            "--policy",
+            "expert",
+        ])
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("MetaWorld only"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
