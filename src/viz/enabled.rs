@@ -14,6 +14,13 @@ fn e(x: impl std::fmt::Display) -> VizError {
 
 impl Inner {
     pub(super) fn new(path: &Path, app: &str) -> Result<Self, VizError> {
+        // The recording usually lives in the run folder, which may not exist yet.
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .map_err(|err| VizError::Rerun(format!("{}: {err}", dir.display())))?;
+        }
+        // rerun wants a valid application id; a bad one is reported, not replaced.
+        let app = rerun::ApplicationId::try_new(app).map_err(e)?;
         let rec = rerun::RecordingStreamBuilder::new(app)
             .save(path)
             .map_err(e)?;
