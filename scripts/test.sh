@@ -11,4 +11,9 @@ fi
 # The simulator tests drive the real MetaWorld through the embedded Python: set up its venv
 # (./.venv; idempotent, about two seconds when already done).
 bash scripts/setup-python.sh
+# LIBERO's own venv (./.venv-libero: robosuite 1.4, LIBERO and its assets; about 1.5 minutes the
+# first time, 2 seconds after). With STORM_REQUIRE_LIBERO set, tests/libero.rs fails rather
+# than skips when that venv is missing.
+bash scripts/setup-libero.sh
+export STORM_REQUIRE_LIBERO=1
 cargo test --locked "$@"

@@ -42,7 +42,7 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     let (ok, report) = python::doctor_report()?;
     println!("{report}");
     if !ok {
-        bail!("the simulator stack is incomplete (see above); run scripts/setup-python.sh");
+        bail!("the simulator stack is incomplete (see above); run scripts/setup-python.sh (MetaWorld) or scripts/setup-libero.sh (LIBERO)");
     }
     if let Some(steps) = args.bench {
         bench(&args, steps.max(1))?;
