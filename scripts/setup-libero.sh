@@ -57,19 +57,8 @@ stamp_text="$(printf '%s\n' "${pins[@]}" "$libero_pin" "${asset_pins[@]}" "$mode
 
 log() { echo "setup-libero: $*" >&2; }
 
-need_debs=()
-for pkg in libegl1 libgl1 libgles2 libosmesa6; do
-  dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need_debs+=("$pkg")
-done
-if ((${#need_debs[@]})); then
-  if [[ $(id -u) -eq 0 ]] && command -v apt-get >/dev/null; then
-    log "installing ${need_debs[*]} (apt)"
-    DEBIAN_FRONTEND=noninteractive apt-get update -qq
-    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${need_debs[@]}" >/dev/null
-  else
-    log "warning: missing Debian packages ${need_debs[*]}; headless rendering may fail (run as root to install)"
-  fi
-fi
+# shellcheck source=headless-gl.sh
+source "$here/scripts/headless-gl.sh"
 
 check() {
   LIBERO_CONFIG_PATH="$venv/libero-config" "$venv/bin/python" - <<'PY'

@@ -34,6 +34,16 @@ pub enum Policy {
     Random,
 }
 
+impl Policy {
+    fn name(self) -> &'static str {
+        match self {
+            Policy::Expert => "expert",
+            Policy::Zero => "zero",
+            Policy::Random => "random",
+        }
+    }
+}
+
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
     /// Simulator: metaworld or libero (LIBERO needs its venv: --python-venv .venv-libero).
@@ -272,14 +282,14 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
                     shift_params: params.clone(),
                     length: 0,
                     success_step: None,
-                    policy: format!("{:?}", args.policy).to_lowercase(),
+                    policy: args.policy.name().to_string(),
                 },
             )?;
         }
         if let Some(l) = log.as_mut() {
             l.write(&json!({
                 "episode": k, "seed": seed, "task": task, "env": sim.name(),
-                "policy": format!("{:?}", args.policy).to_lowercase(), "shift": args.shift.to_string(),
+                "policy": args.policy.name(), "shift": args.shift.to_string(),
                 "params": params, "success": success, "success_step": success_step, "steps": steps,
             }))?;
         }
@@ -294,7 +304,7 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     let rate = successes as f64 / args.episodes as f64;
     let summary = json!({
         "summary": true, "env": sim.name(), "task": task, "instruction": instruction,
-        "policy": format!("{:?}", args.policy).to_lowercase(), "shift": args.shift.to_string(),
+        "policy": args.policy.name(), "shift": args.shift.to_string(),
         "episodes": args.episodes, "successes": successes, "success_rate": rate,
         "seconds": t0.elapsed().as_secs_f64(),
     });
@@ -306,7 +316,7 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         args.shift,
         args.episodes,
         100.0 * rate,
-        format!("{:?}", args.policy).to_lowercase()
+        args.policy.name()
     );
     Ok(())
 }

@@ -20,6 +20,43 @@ use super::python::{py_error, with_gil};
 use super::render::{orient_into, Orientation};
 use super::{EnvError, EpisodeSpec, Frame, Image, Observation, Step};
 
+/// `impl Env` (and close-on-drop) for a simulator struct whose field `env` is a [`PyEnv`]: every
+/// simulator is the same episode machine, only construction and extras differ.
+macro_rules! env_over_py_env {
+    ($t:ty) => {
+        impl $crate::envs::Env for $t {
+            fn reset(
+                &mut self,
+                spec: &$crate::envs::EpisodeSpec,
+            ) -> Result<$crate::envs::Observation, $crate::envs::EnvError> {
+                self.env.reset(spec)
+            }
+            fn step(
+                &mut self,
+                action: &[f32],
+            ) -> Result<$crate::envs::Step, $crate::envs::EnvError> {
+                self.env.step(action)
+            }
+            fn instruction(&self) -> &str {
+                self.env.instruction()
+            }
+            fn action_dim(&self) -> usize {
+                self.env.action_dim()
+            }
+            fn close(&mut self) {
+                self.env.close();
+            }
+        }
+
+        impl Drop for $t {
+            fn drop(&mut self) {
+                self.env.close();
+            }
+        }
+    };
+}
+pub(crate) use env_over_py_env;
+
 pub(crate) struct PyEnv {
     obj: Py<PyAny>,
     task: String,

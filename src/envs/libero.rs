@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use super::bridge::PyEnv;
 use super::python::{import, py_error, with_gil};
 use super::render::{RenderConfig, RenderPreset};
-use super::{Env, EnvError, EpisodeSpec, Observation, Step};
+use super::{EnvError, Observation};
 
 /// The five suites, in LIBERO's order.
 pub const SUITES: [&str; 5] = [
@@ -274,33 +274,7 @@ impl Libero {
     }
 }
 
-impl Env for Libero {
-    fn reset(&mut self, spec: &EpisodeSpec) -> Result<Observation, EnvError> {
-        self.env.reset(spec)
-    }
-
-    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
-        self.env.step(action)
-    }
-
-    fn instruction(&self) -> &str {
-        self.env.instruction()
-    }
-
-    fn action_dim(&self) -> usize {
-        self.env.action_dim()
-    }
-
-    fn close(&mut self) {
-        self.env.close();
-    }
-}
-
-impl Drop for Libero {
-    fn drop(&mut self) {
-        self.close();
-    }
-}
+super::bridge::env_over_py_env!(Libero);
 
 #[cfg(test)]
 mod tests {

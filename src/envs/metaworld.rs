@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use super::bridge::PyEnv;
 use super::python::{import, py_error, with_gil};
 use super::render::{Orientation, RenderConfig};
-use super::{Env, EnvError, EpisodeSpec, Observation, Step};
+use super::EnvError;
 
 /// MetaWorld's `max_path_length`: a 501st step raises inside MetaWorld.
 pub const MAX_HORIZON: usize = 500;
@@ -190,33 +190,7 @@ pub(crate) fn render_settings<'py>(
     Ok(settings)
 }
 
-impl Env for MetaWorld {
-    fn reset(&mut self, spec: &EpisodeSpec) -> Result<Observation, EnvError> {
-        self.env.reset(spec)
-    }
-
-    fn step(&mut self, action: &[f32]) -> Result<Step, EnvError> {
-        self.env.step(action)
-    }
-
-    fn instruction(&self) -> &str {
-        self.env.instruction()
-    }
-
-    fn action_dim(&self) -> usize {
-        self.env.action_dim()
-    }
-
-    fn close(&mut self) {
-        self.env.close();
-    }
-}
-
-impl Drop for MetaWorld {
-    fn drop(&mut self) {
-        self.close();
-    }
-}
+super::bridge::env_over_py_env!(MetaWorld);
 
 #[cfg(test)]
 mod tests {
