@@ -108,6 +108,70 @@ fn suites_init_states_cameras_and_success_are_libero_s_own() {
     let other = env.reset(&spec(4)).unwrap();
     assert_eq!(other.frame.sim_state, states[4]);
 
+    // OOD shifts: lighting darkens, texture repaints floor / walls / table; the physics state is
+    // untouched, the same (seed, shift) repeats, and `none` afterwards is the ID scene again.
+    let shifted = |env: &mut Libero, shift: &str| {
+        let spec = EpisodeSpec {
+            seed: 4,
+            shift: shift.parse().unwrap(),
+        };
+        env.reset(&spec).unwrap()
+    };
+    let mean = |o: &storm::envs::Observation, i: usize| {
+        let px = &o.frame.images[i].rgb;
+        px.iter().map(|&v| v as f64).sum::<f64>() / px.len() as f64
+    };
+    let dark = shifted(&mut env, "lighting:dark");
+    assert_eq!(dark.frame.sim_state, other.frame.sim_state);
+    assert!(env.episode_params()["diffuse_scale"].is_number());
+    for i in 0..2 {
+        assert!(mean(&dark, i) < 0.8 * mean(&other, i), "camera {i}: darker");
+    }
+    let tex = shifted(&mut env, "texture");
+    assert_eq!(tex.frame.sim_state, other.frame.sim_state);
+    let params = env.episode_params().clone();
+    assert!(
+        params["floor"].is_string() && params["table"].is_string(),
+        "{params}"
+    );
+    let changed = |a: &[u8], b: &[u8]| {
+        let n = a
+            .chunks_exact(3)
+            .zip(b.chunks_exact(3))
+            .filter(|(p, q)| p.iter().zip(*q).any(|(x, y)| x.abs_diff(*y) > 10))
+            .count();
+        n as f64 / (a.len() / 3) as f64
+    };
+    let frac = changed(&tex.frame.images[0].rgb, &other.frame.images[0].rgb);
+    assert!(
+        frac > 0.1,
+        "texture changed {frac:.3} of the agentview pixels"
+    );
+    let tex_again = shifted(&mut env, "texture");
+    assert!(tex_again.frame.images[0].rgb == tex.frame.images[0].rgb);
+    let back = shifted(&mut env, "none");
+    assert!(
+        back.frame.images[0].rgb == other.frame.images[0].rgb,
+        "ID scene restored"
+    );
+    let err = env
+        .reset(&EpisodeSpec {
+            seed: 4,
+            shift: "distractors:easy".parse().unwrap(),
+        })
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("distractors exist for MetaWorld only"),
+        "{err}"
+    );
+    let err = env.step(&[0.0; 7]).unwrap_err();
+    assert!(
+        matches!(err, EnvError::Usage { .. }),
+        "a failed reset leaves no episode: {err}"
+    );
+    env.reset(&spec(4)).unwrap();
+
     // Steps: zero actions leave the drawer open (no success); the horizon ends the episode.
     for t in 0..4 {
         let s = env.step(&[0.0; 7]).unwrap();
@@ -216,6 +280,8 @@ fn rollout_and_tasks_run_from_the_cli() {
             "3",
             "--size",
             "32",
+            "--shift",
+            "lighting:bright",
             "--out",
         ])
         .arg(&out)
@@ -234,6 +300,8 @@ fn rollout_and_tasks_run_from_the_cli() {
         .collect();
     assert_eq!(lines.len(), 3);
     assert_eq!(lines[1]["params"]["init_state"], 1);
+    assert_eq!(lines[1]["shift"], "lighting:bright");
+    assert!(lines[1]["params"]["diffuse_scale"].is_number());
     assert_eq!(lines[2]["success_rate"], 0.0);
     let store = EpisodeStore::open(&out).unwrap();
     assert_eq!(store.len(), 2);

@@ -36,6 +36,8 @@ import zipfile
 
 import numpy as np
 
+from storm_envs import shifts as _shifts
+
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 ACTION_DIM = 7  # OSC_POSE end-effector delta (6) + gripper (1), each in [-1, 1]
@@ -45,6 +47,67 @@ PROPRIO_DIM = 8
 # Full robot state, fixed order (recorded per dataset).
 STATE_KEYS = ("robot0_joint_pos", "robot0_joint_vel", "robot0_eef_pos", "robot0_eef_quat",
               "robot0_gripper_qpos", "robot0_gripper_qvel")
+
+
+# Scenery materials of LIBERO's arenas (floor, walls, tables); a texture shift gives each one
+# present another texture from LIBERO's own pool (assets/textures), chosen among the files
+# whose names fit the role (a floor gets a floor or tile texture, a wall a wall or plaster one).
+SCENERY_MATERIALS = {
+    "floor": ("floorplane",),
+    "walls": ("walls_mat",),
+    "table": ("table_texture", "living_room_table", "study_table", "coffee_table"),
+}
+_ROLE_WORDS = {
+    "floor": ("floor", "tile"),
+    "walls": ("wall", "plaster", "stucco"),
+    "table": ("wood", "marble", "ceramic", "gotham", "canvas"),
+}
+
+
+def _texture_pool(role):
+    files = sorted(f for f in os.listdir(os.path.join(_libero_root(), "assets", "textures"))
+                   if f.endswith(".png"))
+    fitting = [f for f in files if any(w in f for w in _ROLE_WORDS[role])]
+    return fitting or files
+
+
+def retexture(sim, rng):
+    """Texture shift on a live robosuite sim, in place: each scenery material's RGB texture gets
+    the pixels of another LIBERO texture, resized to the texture's own size (a compiled model
+    cannot grow new textures), and is re-uploaded to the render context (the GL context keeps
+    its own copy). Returns {role: texture file}."""
+    import mujoco
+    from PIL import Image
+
+    model = sim.model._model
+    folder = os.path.join(_libero_root(), "assets", "textures")
+    ctx = getattr(sim, "_render_context_offscreen", None)
+    params = {}
+    for role, names in SCENERY_MATERIALS.items():
+        for name in names:
+            mat = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_MATERIAL, name)
+            if mat < 0:
+                continue
+            tex = int(model.mat_texid[mat, mujoco.mjtTextureRole.mjTEXROLE_RGB])
+            if tex < 0:
+                continue
+            pool = _texture_pool(role)
+            pick = pool[int(rng.integers(len(pool)))]
+            w, h, c = int(model.tex_width[tex]), int(model.tex_height[tex]), int(model.tex_nchannel[tex])
+            cube = int(model.tex_type[tex]) == int(mujoco.mjtTexture.mjTEXTURE_CUBE)
+            face_h = w if cube else h  # a cube texture is 6 square faces stacked
+            img = Image.open(os.path.join(folder, pick)).convert("RGBA" if c == 4 else "RGB")
+            face = np.asarray(img.resize((w, face_h), Image.BILINEAR), dtype=np.uint8)
+            data = np.tile(face, (h // face_h, 1, 1)) if cube else face
+            adr = int(model.tex_adr[tex])
+            model.tex_data[adr: adr + w * h * c] = data.reshape(-1)
+            if ctx is not None:
+                ctx.gl_ctx.make_current()
+                mujoco.mjr_uploadTexture(model, ctx.con, tex)
+            params[role] = pick
+    if not params:
+        raise RuntimeError("no scenery material to retexture in this LIBERO scene")
+    return params
 
 
 def _ensure_config():
@@ -222,8 +285,9 @@ class LiberoEnv:
         return images, proprio, state, sim
 
     def reset(self, seed, shift_kind="none", shift_level=""):
-        if shift_kind != "none":
-            raise ValueError(f"LIBERO has no {shift_kind!r} shift here (only MetaWorld shifts are implemented)")
+        if shift_kind not in ("none", "lighting", "texture"):
+            raise ValueError(f"LIBERO has no {shift_kind!r} shift here (lighting and texture are implemented; "
+                             "distractors exist for MetaWorld only)")
         # LIBERO's _load_model appends the articulated objects' open/close samplers to a list it
         # never clears, and every reset reloads the model; so the k-th reset draws k extra
         # numbers before placing the fixtures (which the init states do not cover: the cabinet
@@ -233,12 +297,20 @@ class LiberoEnv:
         self.env.env.object_property_initializers = []
         self.env.seed(int(seed))
         self.env.reset()
+        # Every reset reloads the model, so the in-distribution scene needs no restoring and a
+        # shift is applied to the fresh model (render-only fields: physics is untouched).
+        rng = _shifts.shift_rng(seed)
+        params = {}
+        if shift_kind == "lighting":
+            params = _shifts.apply_lighting(self.env.env.sim.model._model, shift_level, rng)
+        elif shift_kind == "texture":
+            params = retexture(self.env.env.sim, rng)
         self.init_index = int(seed) % self.init_states.shape[0]
         obs = self.env.set_init_state(self.init_states[self.init_index])
         zero = np.zeros(ACTION_DIM)
         for _ in range(self.settle_steps):
             obs, _r, _d, _i = self.env.step(zero)
-        self.shift_params = {"init_state": self.init_index}
+        self.shift_params = {"init_state": self.init_index, **params}
         return self._observe(obs)
 
     def step(self, action):

@@ -28,11 +28,6 @@ def task_names():
     return list(ALL_V3_ENVIRONMENTS.keys())
 
 
-def _shift_rng(seed):
-    # A stream of its own, so shift parameters do not depend on how many draws MetaWorld made.
-    return np.random.default_rng([int(seed), 0x5348494654])
-
-
 class MetaWorldEnv:
     def __init__(self, task, cameras, width, height, settings):
         import metaworld
@@ -103,7 +98,7 @@ class MetaWorldEnv:
         # the observation reset() returns and a frame rendered from it show the previous layout.
         # The observation is recomputed from the forwarded state (frame stack = current, as
         # MetaWorld's reset does) so the first image, state and expert input agree.
-        self.shift_params = self.scene.apply(shift_kind, shift_level, _shift_rng(seed),
+        self.shift_params = self.scene.apply(shift_kind, shift_level, _shifts.shift_rng(seed),
                                              [(c, self.width / self.height) for c in self.camera_ids])
         env = self.env
         env._prev_obs = env._get_curr_obs_combined_no_goal().copy()

@@ -42,6 +42,49 @@ _HIDE = np.array([0.0, 0.0, 0.0, 0.0])  # alpha 0: MuJoCo skips the geom when bu
 _NOT_TASK_BODIES = ("world", "tablelink", "RetainingWall")
 
 
+def shift_rng(seed):
+    """The shift's own random stream for an episode seed, so shift parameters do not depend on
+    how many draws the simulator made."""
+    return np.random.default_rng([int(seed), 0x5348494654])
+
+
+def apply_lighting(mdl, level, rng):
+    """Lighting shift `level` on any MjModel, in place (lights and headlight are read at every
+    frame, so no recompilation); returns the drawn parameters. Shared by MetaWorld's Scene and
+    the LIBERO env."""
+    nl = mdl.nlight
+    if level == "dark":
+        scale = rng.uniform(0.1, 0.3)
+        mdl.light_diffuse[:] *= scale
+        mdl.light_specular[:] *= scale
+        amb = rng.uniform(0.05, 0.15)
+        mdl.vis.headlight.ambient[:] = amb
+        mdl.vis.headlight.diffuse[:] *= scale
+        return {"diffuse_scale": float(scale), "headlight_ambient": float(amb)}
+    if level == "bright":
+        scale = rng.uniform(1.8, 2.6)
+        mdl.light_diffuse[:] = np.clip(mdl.light_diffuse * scale, 0, 1)
+        amb = rng.uniform(0.6, 0.8)
+        mdl.vis.headlight.ambient[:] = amb
+        return {"diffuse_scale": float(scale), "headlight_ambient": float(amb)}
+    if level == "coloured":
+        colour = rng.uniform(0.2, 1.0, size=3)
+        colour /= colour.max()
+        mdl.light_diffuse[:] = np.clip(mdl.light_diffuse * colour * 2.0, 0, 1)
+        mdl.vis.headlight.ambient[:] = mdl.vis.headlight.ambient * colour
+        return {"colour": colour.tolist()}
+    if level == "side":
+        # Low, grazing light from a random azimuth, headlight dimmed so the direction shows.
+        az = rng.uniform(0, 2 * np.pi, size=nl)
+        el = rng.uniform(0.15, 0.35, size=nl)
+        dirs = np.stack([np.cos(az), np.sin(az), -el], axis=1)
+        mdl.light_dir[:] = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        mdl.light_diffuse[:] = np.clip(mdl.light_diffuse * 2.2, 0, 1)
+        mdl.vis.headlight.ambient[:] = 0.15
+        return {"azimuth": az.tolist(), "elevation": el.tolist()}
+    raise ValueError(f"unknown lighting level {level!r}: expected one of {', '.join(LIGHTING_LEVELS)}")
+
+
 def _texture_dir():
     import metaworld
 
@@ -191,38 +234,7 @@ class Scene:
         return params
 
     def _lighting(self, level, rng):
-        mdl = self.model
-        nl = mdl.nlight
-        if level == "dark":
-            scale = rng.uniform(0.1, 0.3)
-            mdl.light_diffuse[:] *= scale
-            mdl.light_specular[:] *= scale
-            amb = rng.uniform(0.05, 0.15)
-            mdl.vis.headlight.ambient[:] = amb
-            mdl.vis.headlight.diffuse[:] *= scale
-            return {"diffuse_scale": float(scale), "headlight_ambient": float(amb)}
-        if level == "bright":
-            scale = rng.uniform(1.8, 2.6)
-            mdl.light_diffuse[:] = np.clip(mdl.light_diffuse * scale, 0, 1)
-            amb = rng.uniform(0.6, 0.8)
-            mdl.vis.headlight.ambient[:] = amb
-            return {"diffuse_scale": float(scale), "headlight_ambient": float(amb)}
-        if level == "coloured":
-            colour = rng.uniform(0.2, 1.0, size=3)
-            colour /= colour.max()
-            mdl.light_diffuse[:] = np.clip(mdl.light_diffuse * colour * 2.0, 0, 1)
-            mdl.vis.headlight.ambient[:] = mdl.vis.headlight.ambient * colour
-            return {"colour": colour.tolist()}
-        if level == "side":
-            # Low, grazing light from a random azimuth, headlight dimmed so the direction shows.
-            az = rng.uniform(0, 2 * np.pi, size=nl)
-            el = rng.uniform(0.15, 0.35, size=nl)
-            dirs = np.stack([np.cos(az), np.sin(az), -el], axis=1)
-            mdl.light_dir[:] = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-            mdl.light_diffuse[:] = np.clip(mdl.light_diffuse * 2.2, 0, 1)
-            mdl.vis.headlight.ambient[:] = 0.15
-            return {"azimuth": az.tolist(), "elevation": el.tolist()}
-        raise ValueError(f"unknown lighting level {level!r}: expected one of {', '.join(LIGHTING_LEVELS)}")
+        return apply_lighting(self.model, level, rng)
 
     def _texture(self, rng):
         t = int(rng.integers(len(self.table_mats)))

@@ -63,7 +63,8 @@ pub struct Args {
     /// Episode k uses seed seed_base + k.
     #[arg(long, default_value_t = 0)]
     pub seed_base: u64,
-    /// Visual shift (MetaWorld): none, lighting:LEVEL, texture, distractors:LEVEL.
+    /// Visual shift: none, lighting:dark|bright|coloured|side, texture, distractors:easy|medium|hard
+    /// (distractors: MetaWorld only).
     #[arg(long, default_value = "none")]
     pub shift: Shift,
     /// Cameras (default: corner4 for MetaWorld; agentview,robot0_eye_in_hand for LIBERO).
@@ -166,9 +167,9 @@ fn build(args: &Args) -> Result<(Sim, RenderConfig, f32, usize)> {
             if args.policy == Policy::Expert {
                 bail!("LIBERO has no scripted experts (its demonstrations are human teleoperation); use zero or random");
             }
-            if args.shift != Shift::None {
+            if matches!(args.shift, Shift::Distractors(_)) {
                 bail!(
-                    "--shift {} is not available for LIBERO (the shifts are MetaWorld's)",
+                    "--shift {}: distractors exist for MetaWorld only (LIBERO has lighting and texture)",
                     args.shift
                 );
             }

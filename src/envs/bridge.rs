@@ -237,6 +237,8 @@ impl PyEnv {
     pub fn reset(&mut self, spec: &EpisodeSpec) -> Result<Observation, EnvError> {
         let (kind, level) = spec.shift.parts();
         let what = format!("reset(seed={}, shift={})", spec.seed, spec.shift);
+        // A reset that fails leaves no episode to step in.
+        self.in_episode = false;
         let (frame, params) = with_gil(|py| {
             let task = Some(self.task.as_str());
             let env = self.obj.bind(py);

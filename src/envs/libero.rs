@@ -10,6 +10,10 @@
 //! - Both cameras (`agentview`, `robot0_eye_in_hand`); proprioception = eef position,
 //!   eef axis-angle, gripper finger positions (8, as LeRobot's LIBERO datasets and our HDF5
 //!   import); the full MuJoCo state for replay.
+//! - OOD shifts at reset, from the episode seed: `lighting:*` (the same recipe as MetaWorld's,
+//!   on the fresh model) and `texture` (floor, walls and table get other LIBERO textures); every
+//!   reset reloads the model, so the in-distribution scene comes back by itself. Distractors are
+//!   MetaWorld's only.
 //! - Frames are rendered by robosuite's own renderer with LIBERO's look (its demonstrations
 //!   were made that way), so only the `default` render preset is accepted.
 //! - Orientation: robosuite's raw read-out is bottom row first; reversing the rows gives the
