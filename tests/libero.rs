@@ -149,26 +149,31 @@ fn suites_init_states_cameras_and_success_are_libero_s_own() {
     );
     let tex_again = shifted(&mut env, "texture");
     assert!(tex_again.frame.images[0].rgb == tex.frame.images[0].rgb);
+    // Distractors: ten render-only objects in the agentview camera's view; physics unchanged.
+    let many = shifted(&mut env, "distractors:hard");
+    let objects = env.episode_params()["objects"].as_array().unwrap().clone();
+    assert_eq!(objects.len(), 10);
+    let drift = many
+        .frame
+        .sim_state
+        .iter()
+        .zip(&other.frame.sim_state)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    assert!(
+        drift < 1e-9,
+        "distractors changed the physics state by {drift}"
+    );
+    let frac = changed(&many.frame.images[0].rgb, &other.frame.images[0].rgb);
+    assert!(
+        frac > 0.01,
+        "distractors changed {frac:.4} of the agentview pixels"
+    );
+    // After shifted episodes, `none` is the in-distribution scene again, pixel for pixel.
     let back = shifted(&mut env, "none");
     assert!(
         back.frame.images[0].rgb == other.frame.images[0].rgb,
         "ID scene restored"
-    );
-    let err = env
-        .reset(&EpisodeSpec {
-            seed: 4,
-            shift: "distractors:easy".parse().unwrap(),
-        })
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("distractors exist for MetaWorld only"),
-        "{err}"
-    );
-    let err = env.step(&[0.0; 7]).unwrap_err();
-    assert!(
-        matches!(err, EnvError::Usage { .. }),
-        "a failed reset leaves no episode: {err}"
     );
     env.reset(&spec(4)).unwrap();
 

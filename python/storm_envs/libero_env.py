@@ -110,6 +110,80 @@ def retexture(sim, rng):
     return params
 
 
+SUPPORT_MATERIALS = SCENERY_MATERIALS["table"] + SCENERY_MATERIALS["floor"]
+_ROBOT_PREFIXES = ("robot0_", "gripper0_", "mount0_")
+
+
+def add_distractor_pool(task_model):
+    """Append the hidden, render-only distractor bodies to robosuite's task model before it is
+    compiled (no joints, contype = conaffinity = 0, alpha 0: physics and the ID frames are
+    unchanged; MetaWorld's pool, shifts.py, is the same). Group 1: robosuite renders visual
+    geoms (group 1) and hides collision geoms (group 0)."""
+    import xml.etree.ElementTree as ET
+
+    for i in range(_shifts.DISTRACTOR_POOL):
+        body = ET.SubElement(task_model.worldbody, "body", name=f"storm_distractor_{i}", pos="0 0 -2")
+        ET.SubElement(body, "geom", name=f"storm_distractor_{i}", type="box", size="0.03 0.03 0.03",
+                      rgba="0 0 0 0", contype="0", conaffinity="0", group="1")
+
+
+def place_libero_distractors(env, level, rng, camera):
+    """Distractor shift on a LIBERO scene whose init state is set: the pool's objects stand on
+    the table (the floor in floor scenes), found by casting a ray down at each candidate, within
+    15 cm of the task objects' bounding box, clear of every object, fixture and robot geom, and
+    inside `camera`'s view."""
+    import mujoco
+
+    if level not in _shifts.DISTRACTOR_COUNTS:
+        raise ValueError(f"unknown distractor level {level!r}: expected easy, medium, hard")
+    sim = env.sim
+    mdl, data = sim.model._model, sim.data._data
+    mujoco.mj_forward(mdl, data)
+    body = lambda n: mujoco.mj_name2id(mdl, mujoco.mjtObj.mjOBJ_BODY, n)  # noqa: E731
+    pool_bodies = np.array([body(f"storm_distractor_{i}") for i in range(_shifts.DISTRACTOR_POOL)])
+    if (pool_bodies < 0).any():
+        raise RuntimeError("the distractor pool is not in this model (reset after add_distractor_pool)")
+    pool_geoms = np.array([mdl.body_geomadr[b] for b in pool_bodies])
+    mats = {mujoco.mj_name2id(mdl, mujoco.mjtObj.mjOBJ_MATERIAL, n) for n in SUPPORT_MATERIALS}
+    mats.discard(-1)
+    tables = {mujoco.mj_name2id(mdl, mujoco.mjtObj.mjOBJ_MATERIAL, n) for n in SCENERY_MATERIALS["table"]}
+    tables.discard(-1)
+    # The bodies that carry a table (else floor) material: a ray may hit their collision geoms,
+    # which have no material, first.
+    table_geoms = [g for g in range(mdl.ngeom) if mdl.geom_matid[g] in tables]
+    support = table_geoms or [g for g in range(mdl.ngeom) if mdl.geom_matid[g] in mats]
+    support = {int(mdl.geom_bodyid[g]) for g in support}
+    if not support:
+        raise RuntimeError("no table or floor geom to stand distractors on")
+    # Bodies of the task (objects, fixtures with their moving parts) and of the robot.
+    roots = set(env.obj_body_id.values())
+    roots |= {b for b in range(mdl.nbody) if (mujoco.mj_id2name(mdl, mujoco.mjtObj.mjOBJ_BODY, b) or "").startswith(_ROBOT_PREFIXES)}
+
+    def is_task(b):
+        while b > 0:
+            if b in roots:
+                return True
+            b = mdl.body_parentid[b]
+        return False
+
+    task_geoms = [g for g in range(mdl.ngeom) if is_task(mdl.geom_bodyid[g])
+                  and mdl.geom_rgba[g, 3] > 0 and mdl.geom_group[g] < 3]
+    keep_out = [(data.geom_xpos[g, :2].copy(), float(mdl.geom_rbound[g])) for g in task_geoms]
+    objects = np.array([data.xpos[b, :2] for b in env.obj_body_id.values()])
+    lo, hi = objects.min(axis=0) - 0.15, objects.max(axis=0) + 0.15
+    hit = np.zeros(1, dtype=np.int32)
+
+    def surface(xy):
+        dist = mujoco.mj_ray(mdl, data, np.array([xy[0], xy[1], 3.0]), np.array([0.0, 0.0, -1.0]),
+                             None, 1, -1, hit)
+        return 3.0 - dist if dist >= 0 and int(mdl.geom_bodyid[hit[0]]) in support else None
+
+    cam = mujoco.mj_name2id(mdl, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    return _shifts.place_distractors(mdl, data, _shifts.DISTRACTOR_COUNTS[level], rng, pool_geoms,
+                                     pool_bodies, keep_out, ((lo[0], hi[0]), (lo[1], hi[1])), surface,
+                                     [(cam, 1.0)])
+
+
 def _ensure_config():
     if "LIBERO_CONFIG_PATH" not in os.environ:
         # Rust sets sys.executable to <venv>/bin/python (storm::envs::python).
@@ -258,6 +332,7 @@ class LiberoEnv:
         self.instruction = self.env.language_instruction
         self.init_index = -1
         self.shift_params = {}
+        self._pool = False
 
     def info(self):
         return {
@@ -285,9 +360,19 @@ class LiberoEnv:
         return images, proprio, state, sim
 
     def reset(self, seed, shift_kind="none", shift_level=""):
-        if shift_kind not in ("none", "lighting", "texture"):
-            raise ValueError(f"LIBERO has no {shift_kind!r} shift here (lighting and texture are implemented; "
-                             "distractors exist for MetaWorld only)")
+        if shift_kind not in ("none", "lighting", "texture", "distractors"):
+            raise ValueError(f"unknown shift kind {shift_kind!r}: expected none, lighting, texture, distractors")
+        if shift_kind == "distractors" and not self._pool:
+            # From now on every model this env compiles carries the hidden pool.
+            task_env = self.env.env
+            original = task_env._load_model
+
+            def load_model_with_pool():
+                original()
+                add_distractor_pool(task_env.model)
+
+            task_env._load_model = load_model_with_pool
+            self._pool = True
         # LIBERO's _load_model appends the articulated objects' open/close samplers to a list it
         # never clears, and every reset reloads the model; so the k-th reset draws k extra
         # numbers before placing the fixtures (which the init states do not cover: the cabinet
@@ -307,6 +392,10 @@ class LiberoEnv:
             params = retexture(self.env.env.sim, rng)
         self.init_index = int(seed) % self.init_states.shape[0]
         obs = self.env.set_init_state(self.init_states[self.init_index])
+        if shift_kind == "distractors":
+            # Placed once the init state has put the objects where they start.
+            params = place_libero_distractors(self.env.env, shift_level, rng, "agentview")
+            obs = self.env.regenerate_obs_from_state(self.init_states[self.init_index])
         zero = np.zeros(ACTION_DIM)
         for _ in range(self.settle_steps):
             obs, _r, _d, _i = self.env.step(zero)

@@ -243,21 +243,6 @@ class Scene:
         self.model.geom_matid[self.floor_geoms] = self.floor_mats[f]
         return {"table": _TABLE_TEXTURES[t], "floor": _FLOOR_TEXTURES[f]}
 
-    def _visible(self, point, radius, cameras):
-        """Is a sphere at `point` inside every camera's image, with a margin? A distractor out
-        of frame would make the episode an unshifted one without anyone noticing."""
-        mdl, data = self.model, self.env.data
-        for c, aspect in cameras:
-            rel = data.cam_xmat[c].reshape(3, 3).T @ (point - data.cam_xpos[c])
-            depth = -rel[2]  # MuJoCo cameras look along their -z axis
-            if depth <= radius:
-                return False
-            half_y = np.tan(np.deg2rad(mdl.cam_fovy[c]) / 2)  # fovy is the vertical angle
-            if (abs(rel[0]) + radius > 0.85 * half_y * aspect * depth
-                    or abs(rel[1]) + radius > 0.85 * half_y * depth):
-                return False
-        return True
-
     def _distractors(self, level, rng, cameras=()):
         if level not in DISTRACTOR_COUNTS:
             raise ValueError(f"unknown distractor level {level!r}: expected easy, medium, hard")
@@ -269,35 +254,64 @@ class Scene:
         for s in range(mdl.nsite):
             if mdl.site_rgba[s, 3] > 0 and mdl.site_group[s] < 3:
                 keep_out.append((data.site_xpos[s, :2], 0.04))
-        placed, out = [], []
-        for k in range(DISTRACTOR_COUNTS[level]):
-            shape = _SHAPES[int(rng.integers(len(_SHAPES)))]
-            size, half_h, radius = _shape_size(shape, rng)
-            best, best_gap = None, -np.inf
-            for _ in range(400):
-                xy = np.array([rng.uniform(*_TABLE_X), rng.uniform(*_TABLE_Y)])
-                if not self._visible(np.array([xy[0], xy[1], half_h]), radius, cameras):
-                    continue
-                gap = min([np.linalg.norm(xy - c) - r - radius for c, r in keep_out + placed] or [np.inf])
-                if gap > best_gap:
-                    best, best_gap = xy, gap
-                if gap > 0.01:
-                    break
-            if best is None:
-                raise RuntimeError(f"no table position for a distractor is visible from cameras {list(cameras)}")
-            gi, bi = self.d_geoms[k], self.d_bodies[k]
-            yaw = rng.uniform(0, 2 * np.pi)
-            rgba = np.append(rng.uniform(0.05, 1.0, size=3), 1.0)
-            mdl.geom_type[gi] = getattr(mujoco.mjtGeom, f"mjGEOM_{shape.upper()}")
-            mdl.geom_size[gi] = size
-            mdl.geom_rbound[gi] = np.linalg.norm(size) if shape in ("box", "ellipsoid") else radius + half_h
-            mdl.geom_rgba[gi] = rgba
-            mdl.body_pos[bi] = [best[0], best[1], half_h]
-            mdl.body_quat[bi] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
-            placed.append((best, radius))
-            out.append({"shape": shape, "pos": [float(best[0]), float(best[1]), float(half_h)],
-                        "size": [float(x) for x in size], "rgba": rgba.tolist(), "clearance": float(best_gap)})
-        return {"objects": out}
+        # MetaWorld's table top is the plane z = 0 over a fixed rectangle.
+        return place_distractors(mdl, data, DISTRACTOR_COUNTS[level], rng, self.d_geoms, self.d_bodies,
+                                 keep_out, (_TABLE_X, _TABLE_Y), lambda xy: 0.0, cameras)
+
+
+def visible(mdl, data, point, radius, cameras):
+    """Is a sphere at `point` inside every camera's image, with a margin? A distractor out of
+    frame would make the episode an unshifted one without anyone noticing. `cameras`: (model
+    camera id, width / height) pairs."""
+    for c, aspect in cameras:
+        rel = data.cam_xmat[c].reshape(3, 3).T @ (point - data.cam_xpos[c])
+        depth = -rel[2]  # MuJoCo cameras look along their -z axis
+        if depth <= radius:
+            return False
+        half_y = np.tan(np.deg2rad(mdl.cam_fovy[c]) / 2)  # fovy is the vertical angle
+        if (abs(rel[0]) + radius > 0.85 * half_y * aspect * depth
+                or abs(rel[1]) + radius > 0.85 * half_y * depth):
+            return False
+    return True
+
+
+def place_distractors(mdl, data, count, rng, pool_geoms, pool_bodies, keep_out, region, surface, cameras):
+    """Show `count` of the hidden render-only pool bodies as primitive objects of random shape,
+    size and colour: each at the candidate (of up to 400 drawn in `region`, an (x range, y range)
+    pair) that keeps farthest from `keep_out` ((xy, radius) pairs) and from the ones already
+    placed, stopping at the first with 1 cm of clearance, among those every camera sees.
+    `surface(xy)` is the support height there, or None where nothing may stand. Returns the
+    drawn parameters."""
+    placed, out = [], []
+    for k in range(count):
+        shape = _SHAPES[int(rng.integers(len(_SHAPES)))]
+        size, half_h, radius = _shape_size(shape, rng)
+        best, best_gap = None, -np.inf
+        for _ in range(400):
+            xy = np.array([rng.uniform(*region[0]), rng.uniform(*region[1])])
+            z = surface(xy)
+            if z is None or not visible(mdl, data, np.array([xy[0], xy[1], z + half_h]), radius, cameras):
+                continue
+            gap = min([np.linalg.norm(xy - c) - r - radius for c, r in keep_out + placed] or [np.inf])
+            if gap > best_gap:
+                best, best_gap, best_z = xy, gap, z
+            if gap > 0.01:
+                break
+        if best is None:
+            raise RuntimeError(f"no support position for a distractor is visible from cameras {list(cameras)}")
+        gi, bi = pool_geoms[k], pool_bodies[k]
+        yaw = rng.uniform(0, 2 * np.pi)
+        rgba = np.append(rng.uniform(0.05, 1.0, size=3), 1.0)
+        mdl.geom_type[gi] = getattr(mujoco.mjtGeom, f"mjGEOM_{shape.upper()}")
+        mdl.geom_size[gi] = size
+        mdl.geom_rbound[gi] = np.linalg.norm(size) if shape in ("box", "ellipsoid") else radius + half_h
+        mdl.geom_rgba[gi] = rgba
+        mdl.body_pos[bi] = [best[0], best[1], best_z + half_h]
+        mdl.body_quat[bi] = [np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)]
+        placed.append((best, radius))
+        out.append({"shape": shape, "pos": [float(best[0]), float(best[1]), float(best_z + half_h)],
+                    "size": [float(x) for x in size], "rgba": rgba.tolist(), "clearance": float(best_gap)})
+    return {"objects": out}
 
 
 def _shape_size(shape, rng):

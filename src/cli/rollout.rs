@@ -63,8 +63,7 @@ pub struct Args {
     /// Episode k uses seed seed_base + k.
     #[arg(long, default_value_t = 0)]
     pub seed_base: u64,
-    /// Visual shift: none, lighting:dark|bright|coloured|side, texture, distractors:easy|medium|hard
-    /// (distractors: MetaWorld only).
+    /// Visual shift: none, lighting:dark|bright|coloured|side, texture, distractors:easy|medium|hard.
     #[arg(long, default_value = "none")]
     pub shift: Shift,
     /// Cameras (default: corner4 for MetaWorld; agentview,robot0_eye_in_hand for LIBERO).
@@ -166,12 +165,6 @@ fn build(args: &Args) -> Result<(Sim, RenderConfig, f32, usize)> {
             };
             if args.policy == Policy::Expert {
                 bail!("LIBERO has no scripted experts (its demonstrations are human teleoperation); use zero or random");
-            }
-            if matches!(args.shift, Shift::Distractors(_)) {
-                bail!(
-                    "--shift {}: distractors exist for MetaWorld only (LIBERO has lighting and texture)",
-                    args.shift
-                );
             }
             if preset.is_some_and(|p| p != RenderPreset::Default) {
                 bail!("LIBERO renders with robosuite's own renderer: --render default only");

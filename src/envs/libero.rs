@@ -11,9 +11,10 @@
 //!   eef axis-angle, gripper finger positions (8, as LeRobot's LIBERO datasets and our HDF5
 //!   import); the full MuJoCo state for replay.
 //! - OOD shifts at reset, from the episode seed: `lighting:*` (the same recipe as MetaWorld's,
-//!   on the fresh model) and `texture` (floor, walls and table get other LIBERO textures); every
-//!   reset reloads the model, so the in-distribution scene comes back by itself. Distractors are
-//!   MetaWorld's only.
+//!   on the fresh model), `texture` (floor, walls and table get other LIBERO textures) and
+//!   `distractors:easy|medium|hard` (1 / 3 / 10 render-only primitives standing on the table or
+//!   floor, clear of the task, in the agentview camera's view); every reset reloads the model,
+//!   so the in-distribution scene comes back by itself.
 //! - Frames are rendered by robosuite's own renderer with LIBERO's look (its demonstrations
 //!   were made that way), so only the `default` render preset is accepted.
 //! - Orientation: robosuite's raw read-out is bottom row first; reversing the rows gives the
