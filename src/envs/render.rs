@@ -90,10 +90,6 @@ pub enum Orientation {
     /// Reverse each row instead: MetaWorld's corner cameras are mounted upside down, so the
     /// bottom-up read-out *plus* their 180° rotation leaves only a left-right mirror to undo.
     FlipCols,
-    /// Rotate by 180°: what OpenVLA's and LeRobot's LIBERO conversions apply. For robosuite's
-    /// cameras that gives a left-right mirror of the scene (rendered text reads backwards), so
-    /// no storm reader uses it by default; kept for matching such datasets.
-    Rotate180,
     /// Already upright (robosuite's "opencv" image convention): copied as is.
     Upright,
 }
@@ -104,12 +100,11 @@ impl std::str::FromStr for Orientation {
         match s {
             "flip-rows" => Ok(Self::FlipRows),
             "flip-cols" => Ok(Self::FlipCols),
-            "rotate-180" => Ok(Self::Rotate180),
             "upright" => Ok(Self::Upright),
             _ => Err(EnvError::Invalid {
                 what: "orientation",
                 value: s.into(),
-                message: "expected flip-rows, flip-cols, rotate-180 or upright".into(),
+                message: "expected flip-rows, flip-cols or upright".into(),
             }),
         }
     }
@@ -132,11 +127,6 @@ pub fn orient_into(raw: &[u8], height: usize, width: usize, how: Orientation, ou
                 for px in raw[r * row..(r + 1) * row].chunks_exact(3).rev() {
                     out.extend_from_slice(px);
                 }
-            }
-        }
-        Orientation::Rotate180 => {
-            for px in raw.chunks_exact(3).rev() {
-                out.extend_from_slice(px);
             }
         }
         Orientation::Upright => out.extend_from_slice(raw),
@@ -172,9 +162,22 @@ mod tests {
         orient_into(&raw(), 2, 3, Orientation::FlipRows, &mut b);
         let rotated: Vec<u8> = pixels(&b).into_iter().rev().collect();
         assert_eq!(pixels(&a), rotated);
+    }
+
+    #[test]
+    fn upright_frames_are_copied_and_names_round_trip() {
         let mut c = Vec::new();
-        orient_into(&raw(), 2, 3, Orientation::Rotate180, &mut c);
-        assert_eq!(pixels(&c), [5, 4, 3, 2, 1, 0]);
+        orient_into(&raw(), 2, 3, Orientation::Upright, &mut c);
+        assert_eq!(pixels(&c), [0, 1, 2, 3, 4, 5]);
+        // The name recorded in dataset JSON parses back (Python sends the same names).
+        for o in [
+            Orientation::FlipRows,
+            Orientation::FlipCols,
+            Orientation::Upright,
+        ] {
+            let name = serde_json::to_value(o).unwrap();
+            assert_eq!(name.as_str().unwrap().parse::<Orientation>().unwrap(), o);
+        }
     }
 
     #[test]
