@@ -192,6 +192,14 @@ fn bad_requests_fail_before_touching_the_output() {
         "{err}"
     );
     assert!(!out.exists());
+    let o = storm()
+        .args(["collect", "--env", "libero", "--tasks", "0", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("LIBERO has none"));
+    assert!(!out.exists());
 
     let o = storm()
         .args([

@@ -26,7 +26,7 @@ const SEED_STRIDE: u64 = 1000;
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
-    /// Simulator (only `metaworld` is available).
+    /// Simulator: `metaworld` (LIBERO has no scripted experts; see `storm rollout`).
     #[arg(long, default_value = "metaworld")]
     pub env: String,
     /// Comma-separated task names, e.g. `pick-place-v3,drawer-open-v3`.
@@ -74,6 +74,12 @@ struct Plan {
 }
 
 fn plan(args: &Args) -> Result<Plan> {
+    if args.env == "libero" {
+        bail!(
+            "collect records scripted experts, and LIBERO has none: import its human demonstrations \
+             with `storm data import --hdf5 FILE`, or play episodes with `storm rollout --env libero`"
+        );
+    }
     if args.env != "metaworld" {
         bail!(
             "unknown --env `{}`: only `metaworld` is available",

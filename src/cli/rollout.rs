@@ -163,9 +163,6 @@ fn build(args: &Args) -> Result<(Sim, RenderConfig, f32, usize)> {
             let Some(suite) = &args.suite else {
                 bail!("--env libero needs --suite ({})", libero::SUITES.join(", "));
             };
-            if args.policy == Policy::Expert {
-                bail!("LIBERO has no scripted experts (its demonstrations are human teleoperation); use zero or random");
-            }
             if preset.is_some_and(|p| p != RenderPreset::Default) {
                 bail!("LIBERO renders with robosuite's own renderer: --render default only");
             }
@@ -193,7 +190,8 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         bail!("--episodes must be > 0");
     }
     if args.policy == Policy::Expert && args.env != "metaworld" {
-        bail!("--policy expert exists for MetaWorld only");
+        // LIBERO's demonstrations are human teleoperation; it ships no scripted policies.
+        bail!("--policy expert exists for MetaWorld only (use zero or random)");
     }
     python::start(venv)?;
     let (mut sim, render, fps, proprio_dim) = build(&args)?;
