@@ -1,6 +1,8 @@
 //! `storm collect` end to end through the binary, against the real MetaWorld: demonstrations
 //! written and read back, resume, several workers, and no half-written episode after a crash.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
@@ -280,11 +282,7 @@ fn rollout_counts_expert_successes_and_logs_every_episode() {
         .unwrap();
     ok(&o);
     assert!(String::from_utf8_lossy(&o.stdout).contains("2/2 episodes succeeded"));
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&log)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines = common::read_jsonl(&log);
     assert_eq!(lines.len(), 3);
     assert!(lines[..2].iter().all(|l| l["success"] == true));
     assert_eq!(lines[2]["success_rate"], 1.0);

@@ -6,6 +6,8 @@
 //! scripts/test.sh makes it and sets STORM_REQUIRE_LIBERO=1, so in CI a missing venv fails;
 //! elsewhere these tests say they are skipped and pass.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::Command;
 use std::sync::Mutex;
@@ -298,11 +300,7 @@ fn rollout_and_tasks_run_from_the_cli() {
     assert!(o.status.success(), "{stderr}");
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(stdout.contains("0/2 episodes succeeded"), "{stdout}");
-    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&log)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines = common::read_jsonl(&log);
     assert_eq!(lines.len(), 3);
     assert_eq!(lines[1]["params"]["init_state"], 1);
     assert_eq!(lines[1]["shift"], "lighting:bright");

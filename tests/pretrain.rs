@@ -60,11 +60,9 @@ fn scenes() -> Vec<Scene> {
 }
 
 fn losses(run: &std::path::Path) -> Vec<(u64, String)> {
-    std::fs::read_to_string(run.join("metrics.jsonl"))
-        .unwrap()
-        .lines()
-        .filter_map(|l| {
-            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+    common::read_jsonl(&run.join("metrics.jsonl"))
+        .into_iter()
+        .filter_map(|v| {
             v.get("loss").map(|loss| {
                 (
                     v["step"].as_u64().unwrap(),
@@ -192,10 +190,9 @@ fn resume_reproduces_the_uninterrupted_run() {
 }
 
 fn last_json(path: &std::path::Path, key: &str) -> serde_json::Value {
-    let text = std::fs::read_to_string(path).unwrap();
-    text.lines()
+    common::read_jsonl(path)
+        .into_iter()
         .rev()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
         .find(|v| v.get(key).is_some())
         .unwrap_or_else(|| panic!("no `{key}` in {}", path.display()))
 }
@@ -263,15 +260,9 @@ fn cpu_config_learns_on_synth_scenes() {
     run(&root.join("trained"), None);
     let untrained = last_json(&root.join("untrained/metrics.jsonl"), "val_fg_ari");
     let trained = last_json(&root.join("trained/metrics.jsonl"), "val_fg_ari");
-    let text = std::fs::read_to_string(root.join("trained/metrics.jsonl")).unwrap();
-    let recs: Vec<f64> = text
-        .lines()
-        .filter_map(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .unwrap()
-                .get("l_rec")
-                .and_then(|v| v.as_f64())
-        })
+    let recs: Vec<f64> = common::read_jsonl(&root.join("trained/metrics.jsonl"))
+        .iter()
+        .filter_map(|v| v.get("l_rec").and_then(|x| x.as_f64()))
         .collect();
     assert_eq!(recs.len(), 600);
     let head: f64 = recs[..20].iter().sum::<f64>() / 20.0;

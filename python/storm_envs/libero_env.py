@@ -269,6 +269,12 @@ def list_tasks(suite):
     return out
 
 
+def task_init_states(suite, task):
+    """The official init states of a task given by name or index."""
+    _, name = resolve_task(suite, task)
+    return load_init_states(task_files(suite, name)[1])
+
+
 class _NumpyOnly(pickle.Unpickler):
     """The classes a torch-saved numpy array needs, and nothing else (no code runs)."""
 

@@ -148,16 +148,8 @@ pub fn tasks(suite: &str) -> Result<Vec<TaskInfo>, EnvError> {
 pub fn init_states(suite: &str, task: &str) -> Result<Vec<Vec<f64>>, EnvError> {
     with_gil(|py| {
         let err = |e: PyErr| py_error(py, e, "reading the init states", Some(task));
-        let m = import(py, "storm_envs.libero_env")?;
-        let (_, name): (usize, String) = m
-            .call_method1("resolve_task", (suite, task))
-            .and_then(|r| r.extract::<(usize, String)>())
-            .map_err(err)?;
-        let files = m
-            .call_method1("task_files", (suite, name.as_str()))
-            .map_err(err)?;
-        let init_file = files.get_item(1).map_err(err)?;
-        m.call_method1("load_init_states", (init_file,))
+        import(py, "storm_envs.libero_env")?
+            .call_method1("task_init_states", (suite, task))
             .and_then(|a| a.call_method0("tolist"))
             .and_then(|l| l.extract::<Vec<Vec<f64>>>())
             .map_err(err)
