@@ -21,6 +21,7 @@ pub mod envs;
 pub mod eval;
 pub mod nn;
 pub mod pipeline;
+pub mod policy;
 pub mod slots;
 pub mod train;
 pub mod util;

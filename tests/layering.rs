@@ -15,7 +15,7 @@ const RULES: &[(&str, &[&str])] = &[
     ("slots", &["nn"]),
     ("envs", &["data"]),
     ("pipeline", &["nn", "data", "checkpoint", "backbones", "slots"]),
-    ("policy", &["nn", "data", "checkpoint", "slots", "backbones", "pipeline"]),
+    ("policy", &["nn", "data", "checkpoint", "slots", "backbones", "pipeline", "envs"]),
     ("eval", &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "envs", "viz"]),
     ("train", &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "eval", "viz"]),
 ];

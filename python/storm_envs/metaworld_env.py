@@ -127,3 +127,16 @@ class MetaWorldEnv:
             self.renderer.close()
             self.renderer = None
         self.env.close()
+
+
+def expert_action(task, state):
+    """The scripted expert of `task` on an observation vector (the 39-d `environment_state` a
+    frame records): MetaWorld's policies are functions of the observation alone, so a policy
+    object outside any env gives the same action as `MetaWorldEnv.expert_action`."""
+    policy = _EXPERTS.get(task)
+    if policy is None:
+        policy = _EXPERTS[task] = ENV_POLICY_MAP[task]()
+    return np.asarray(policy.get_action(np.asarray(state, dtype=np.float64)), dtype=np.float32)
+
+
+_EXPERTS = {}

@@ -202,3 +202,21 @@ mod tests {
         assert!(super::instruction("pick-place-v9").is_err());
     }
 }
+
+/// MetaWorld's scripted expert for `task` as a function of the observation vector alone (a
+/// frame's `state`, the 39-d observation): the same action [`MetaWorld::expert_action`] gives
+/// for that state, without holding the env. Needs [`super::python::start`] first.
+pub fn expert_action_for(task: &str, state: &[f64]) -> Result<Vec<f32>, EnvError> {
+    instruction(task)?;
+    with_gil(|py| {
+        let t = Some(task);
+        let m = import(py, "storm_envs.metaworld_env")?;
+        let a = m
+            .call_method1("expert_action", (task, state.to_vec()))
+            .map_err(|e| py_error(py, e, "running the scripted expert", t))?;
+        let a: PyReadonlyArray1<f32> = a
+            .extract::<PyReadonlyArray1<f32>>()
+            .map_err(|e| py_error(py, e, "reading the expert's action", t))?;
+        Ok(a.as_array().to_vec())
+    })
+}

@@ -1,0 +1,40 @@
+//! Level 3: stage 2 of STORM (paper §III-C, Fig. 1b): a policy that acts from slots.
+//!
+//! Every policy, learned or fixed, implements [`Policy`]: `reset` at the start of an episode,
+//! `act` once per environment step (a learned policy predicts a chunk of actions and queues
+//! them, as LeRobot's `select_action` does). The episode loop of `storm collect`, `storm
+//! rollout` and `storm eval` drives this trait and nothing else.
+//!
+//! | file | owns |
+//! |---|---|
+//! | [`fixed`] | the scripted expert, zero and random policies |
+
+pub mod fixed;
+
+pub use crate::envs::Observation;
+
+/// A policy as the episode loop sees it.
+pub trait Policy {
+    /// For logs and result tables: `expert`, `zero`, `random` or the learned policy's name.
+    fn name(&self) -> String;
+    /// Start an episode of `instruction`: clear the frame history and queued actions; `seed`
+    /// (the episode's) seeds whatever the policy samples.
+    fn reset(&mut self, instruction: &str, seed: u64) -> Result<(), PolicyError>;
+    /// The action to apply now (the env's action size).
+    fn act(&mut self, obs: &Observation) -> Result<Vec<f32>, PolicyError>;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error(transparent)]
+    Env(#[from] crate::envs::EnvError),
+    #[error("{0}")]
+    Usage(String),
+    #[error("{path}: {message}")]
+    File {
+        path: std::path::PathBuf,
+        message: String,
+    },
+    #[error(transparent)]
+    Tensor(#[from] candle_core::Error),
+}
