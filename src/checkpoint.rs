@@ -146,13 +146,20 @@ impl RunDir {
     }
 }
 
-/// Every variable of a `VarMap` as named tensors (detached copies of the current values).
+/// Every variable of a `VarMap` as named tensors: copies of the current values, which later
+/// optimiser steps do not change. (candle's `detach()` alone shares the variable's storage, so a
+/// snapshot taken before a step would change with the step.)
 pub fn varmap_tensors(map: &candle_nn::VarMap) -> HashMap<String, Tensor> {
     map.data()
         .lock()
         .expect("varmap lock")
         .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .map(|(k, v)| {
+            let t = v.as_tensor().detach();
+            // A copy of a tensor in storage that only this snapshot owns.
+            let copy = t.copy().expect("copying a variable");
+            (k.clone(), copy)
+        })
         .collect()
 }
 

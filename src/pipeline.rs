@@ -23,11 +23,65 @@ use crate::nn::init::trainable;
 use crate::slots::{SlotsConfig, StormModule};
 use crate::util::rng::Rng;
 
-pub type Error = Box<dyn std::error::Error + Send + Sync>;
+/// What can go wrong running a STORM module on its backbones, and in the training and
+/// evaluation loops built on it: each variant keeps the source's own error, which names the file
+/// or tensor.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error(transparent)]
+    Load(#[from] crate::backbones::LoadError),
+    #[error(transparent)]
+    Checkpoint(#[from] crate::checkpoint::CheckpointError),
+    #[error(transparent)]
+    Data(#[from] crate::data::DataError),
+    #[error(transparent)]
+    Episodes(#[from] crate::data::episodes::EpisodeError),
+    #[error(transparent)]
+    Cache(#[from] crate::data::feature_cache::CacheError),
+    #[error(transparent)]
+    Image(#[from] crate::data::image::ImageError),
+    #[error(transparent)]
+    Tensor(#[from] candle_core::Error),
+    #[error(transparent)]
+    Config(#[from] crate::util::config::ConfigError),
+    #[error("{path}: {message}")]
+    File { path: PathBuf, message: String },
+    /// A setting or an input that cannot work, said in a sentence naming the field.
+    #[error("{0}")]
+    Invalid(String),
+    /// An error of a higher layer (metrics, simulators, recording) passed through a loop.
+    #[error(transparent)]
+    Other(Box<dyn std::error::Error + Send + Sync>),
+}
+
+impl From<String> for Error {
+    fn from(s: String) -> Self {
+        Error::Invalid(s)
+    }
+}
+
+impl From<&str> for Error {
+    fn from(s: &str) -> Self {
+        Error::Invalid(s.to_string())
+    }
+}
+
+impl From<std::io::Error> for Error {
+    fn from(e: std::io::Error) -> Self {
+        Error::Other(Box::new(e))
+    }
+}
+
+impl From<serde_json::Error> for Error {
+    fn from(e: serde_json::Error) -> Self {
+        Error::Other(Box::new(e))
+    }
+}
+
 pub type Result<T> = std::result::Result<T, Error>;
 
 fn err(msg: impl Into<String>) -> Error {
-    msg.into().into()
+    Error::Invalid(msg.into())
 }
 
 /// Which frozen models a STORM module runs on, and at what input size.
@@ -56,13 +110,106 @@ fn default_feature_batch() -> usize {
     16
 }
 
+impl ModelsConfig {
+    /// The same models named so that they are found from any directory: local folders and files
+    /// as absolute paths, hub ids left as ids (they resolve through the hub cache anywhere).
+    pub fn portable(&self) -> Self {
+        let abs = |spec: &str| -> String {
+            let p = Path::new(spec);
+            if p.exists() {
+                p.canonicalize()
+                    .map(|c| c.display().to_string())
+                    .unwrap_or_else(|_| spec.to_string())
+            } else {
+                spec.to_string()
+            }
+        };
+        Self {
+            dinov2: abs(&self.dinov2),
+            clip: abs(&self.clip),
+            tokenizer: self.tokenizer.as_deref().map(abs),
+            ..self.clone()
+        }
+    }
+
+    /// These models with the locations a user gives instead (`--dinov2`, `--clip`,
+    /// `--tokenizer`): the same checkpoints moved elsewhere, checked by their fingerprints.
+    pub fn relocated(&self, o: &BackboneOverrides) -> Self {
+        Self {
+            dinov2: o.dinov2.clone().unwrap_or_else(|| self.dinov2.clone()),
+            clip: o.clip.clone().unwrap_or_else(|| self.clip.clone()),
+            tokenizer: o.tokenizer.clone().or_else(|| self.tokenizer.clone()),
+            ..self.clone()
+        }
+    }
+}
+
+/// Where the backbones of an exported module or policy are now, when not where it was trained.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BackboneOverrides {
+    pub dinov2: Option<String>,
+    pub clip: Option<String>,
+    pub tokenizer: Option<String>,
+}
+
+/// Content fingerprints of the backbones a module was trained on ([`Weights::fingerprint`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Fingerprints {
+    pub dinov2: String,
+    pub clip: String,
+}
+
 /// Written next to an exported module (`module.json`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ModuleInfo {
     pub slots: SlotsConfig,
+    /// Absolute paths or hub ids ([`ModelsConfig::portable`]).
     pub models: ModelsConfig,
     /// Training steps the weights have seen.
     pub step: u64,
+    /// The stage-1 objective the module was trained with; stage 2 refines it with the same one.
+    /// (Absent in modules exported before 2026-12-15: the default weights apply.)
+    #[serde(default)]
+    pub loss: Option<crate::slots::LossConfig>,
+    /// Absent in modules exported before 2026-12-15 (then nothing is checked).
+    #[serde(default)]
+    pub fingerprints: Option<Fingerprints>,
+}
+
+impl FrozenModels {
+    /// The backbones of `info`, at their recorded location or at `overrides`; refuses weights
+    /// whose content differs from what the module was trained on.
+    pub fn load_for(
+        info: &ModuleInfo,
+        overrides: &BackboneOverrides,
+        device: &Device,
+    ) -> Result<Self> {
+        let models = Self::load(&info.models.relocated(overrides), device)?;
+        if let Some(f) = &info.fingerprints {
+            for (what, want, weights) in [
+                ("DINOv2", &f.dinov2, &models.dinov2_weights),
+                ("CLIP", &f.clip, &models.clip_weights),
+            ] {
+                let got = weights.fingerprint()?;
+                if &got != want {
+                    return Err(err(format!(
+                        "{}: this {what} checkpoint (fingerprint {got}) is not the one the module was trained on ({want}); pass the right one with --{}",
+                        weights.display_path().display(),
+                        what.to_lowercase()
+                    )));
+                }
+            }
+        }
+        Ok(models)
+    }
+
+    /// The fingerprints to record with a module trained on these models.
+    pub fn fingerprints(&self) -> Result<Fingerprints> {
+        Ok(Fingerprints {
+            dinov2: self.dinov2_weights.fingerprint()?,
+            clip: self.clip_weights.fingerprint()?,
+        })
+    }
 }
 
 /// The frozen models of a run, loaded.
@@ -204,10 +351,15 @@ pub fn preprocessors(image_size: usize, clip_size: usize) -> (Preprocess, Prepro
     (dino, clip)
 }
 
-/// Save a module for stage 2 and `storm discover`: `dir/module.safetensors` + `dir/module.json`.
+/// Save a module for stage 2 and `storm discover`: `dir/module.safetensors` + `dir/module.json`
+/// (with the backbones named portably).
 pub fn export_module(dir: &Path, map: &VarMap, info: &ModuleInfo) -> Result<()> {
     crate::util::fs::save_safetensors(&dir.join("module.safetensors"), &varmap_tensors(map))?;
-    let json = serde_json::to_vec_pretty(info)?;
+    let info = ModuleInfo {
+        models: info.models.portable(),
+        ..info.clone()
+    };
+    let json = serde_json::to_vec_pretty(&info)?;
     crate::util::fs::atomic_write(&dir.join("module.json"), &json)?;
     Ok(())
 }
@@ -215,19 +367,21 @@ pub fn export_module(dir: &Path, map: &VarMap, info: &ModuleInfo) -> Result<()> 
 /// Load a module written by [`export_module`] (a `storm pretrain` run folder).
 pub fn load_module(dir: &Path, device: &Device) -> Result<(StormModule, VarMap, ModuleInfo)> {
     let info_path = dir.join("module.json");
-    let text = std::fs::read_to_string(&info_path).map_err(|e| {
-        err(format!(
-            "{}: {e} (is this a `storm pretrain` run folder?)",
-            info_path.display()
-        ))
+    let text = std::fs::read_to_string(&info_path).map_err(|e| Error::File {
+        path: info_path.clone(),
+        message: format!("{e} (is this a `storm pretrain` run folder?)"),
     })?;
-    let info: ModuleInfo =
-        serde_json::from_str(&text).map_err(|e| err(format!("{}: {e}", info_path.display())))?;
+    let info: ModuleInfo = serde_json::from_str(&text).map_err(|e| Error::File {
+        path: info_path.clone(),
+        message: e.to_string(),
+    })?;
     let map = VarMap::new();
     let module = StormModule::new(&info.slots, trainable(&map, Rng::new(0), device))?;
     let w = dir.join("module.safetensors");
-    let tensors = candle_core::safetensors::load(&w, device)
-        .map_err(|e| err(format!("{}: {e}", w.display())))?;
+    let tensors = candle_core::safetensors::load(&w, device).map_err(|e| Error::File {
+        path: w.clone(),
+        message: e.to_string(),
+    })?;
     load_varmap(&map, &tensors, &w)?;
     Ok((module, map, info))
 }

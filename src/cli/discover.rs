@@ -12,7 +12,7 @@ use crate::eval::discovery::{
     input_preprocess, overlay, save_overlay, score_batch, DiscoveryConfig, MaskSource, Protocol,
 };
 use crate::eval::{MetricAccumulator, MetricConfig, MetricsReport};
-use crate::pipeline::{load_module, FrozenModels};
+use crate::pipeline::{load_module, BackboneOverrides, FrozenModels};
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 pub enum DatasetArg {
@@ -71,11 +71,39 @@ pub struct Args {
     pub limit: Option<usize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[command(flatten)]
+    pub backbones: BackboneArgs,
+}
+
+/// Where the backbones of a trained module or policy are now, when they moved since training
+/// (checked against the fingerprints recorded at training time).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct BackboneArgs {
+    /// DINOv2 checkpoint to use instead of the one recorded with the run.
+    #[arg(long)]
+    pub dinov2: Option<String>,
+    /// CLIP checkpoint to use instead of the one recorded with the run.
+    #[arg(long)]
+    pub clip: Option<String>,
+    /// tokenizer.json (or its folder) to use instead of the recorded one.
+    #[arg(long)]
+    pub tokenizer: Option<String>,
+}
+
+impl BackboneArgs {
+    pub fn overrides(&self) -> BackboneOverrides {
+        BackboneOverrides {
+            dinov2: self.dinov2.clone(),
+            clip: self.clip.clone(),
+            tokenizer: self.tokenizer.clone(),
+        }
+    }
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {
     let (module, _map, info) = load_module(&args.checkpoint, device).map_err(|e| anyhow!("{e}"))?;
-    let models = FrozenModels::load(&info.models, device).map_err(|e| anyhow!("{e}"))?;
+    let models = FrozenModels::load_for(&info, &args.backbones.overrides(), device)
+        .map_err(|e| anyhow!("{e}"))?;
     let format = match args.dataset {
         DatasetArg::Coco => Format::Coco,
         DatasetArg::Voc => Format::Voc,

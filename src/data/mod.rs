@@ -24,6 +24,7 @@ pub mod rle;
 pub mod synth;
 pub mod vgcoco;
 pub mod voc;
+pub mod windows;
 
 use std::path::{Path, PathBuf};
 

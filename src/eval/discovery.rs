@@ -23,7 +23,7 @@ use crate::data::nouns_select::select_nouns;
 use crate::data::{ImageRecord, Mask};
 use crate::nn::interp::{self, nearest_exact_indices, Filter};
 use crate::pipeline::{FrozenModels, Result};
-use crate::slots::{SlotInit, SlotOutput, StormModule};
+use crate::slots::{noun_rng, SlotInit, SlotOutput, StormModule};
 use crate::util::rng::Rng;
 
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -160,33 +160,27 @@ pub fn conditioning(
     device: &Device,
 ) -> Result<(SlotInit, Vec<Vec<i64>>)> {
     let e = models.widths().2;
-    let mut texts = Vec::with_capacity(records.len());
-    let mut mask = Vec::with_capacity(records.len() * k);
+    let mut nouns = Vec::with_capacity(records.len());
     let mut selected = Vec::with_capacity(records.len());
     for (i, rec) in records.iter().enumerate() {
-        let mut rng = Rng::stream(seed ^ (first_index + i) as u64, "discovery-nouns");
+        let mut rng = noun_rng(seed, (first_index + i) as u64);
         let sel = select_nouns(&rec.names, if condition { k } else { 0 }, &mut rng);
-        let mut rows = Vec::with_capacity(k);
-        if sel.num_conditioned() > 0 {
-            let names: Vec<&str> = sel.names.iter().map(String::as_str).collect();
-            let emb = models.text_embeddings(&names)?;
-            for j in 0..names.len() {
-                rows.push(emb.get(j)?);
-            }
-        }
-        for _ in rows.len()..k {
-            rows.push(Tensor::zeros(e, DType::F32, device)?);
-        }
-        texts.push(Tensor::stack(&rows, 0)?);
-        mask.extend((0..k).map(|j| (j < sel.num_conditioned()) as u8 as f32));
         let mut s = sel.selected_indices();
         s.resize(k, -1);
         selected.push(s);
+        nouns.push(sel.names);
     }
-    let init = SlotInit {
-        text: Tensor::stack(&texts, 0)?,
-        mask: Tensor::from_vec(mask, (records.len(), k), device)?,
-    };
+    let init = SlotInit::from_nouns(
+        &nouns,
+        k,
+        e,
+        |names| {
+            models
+                .text_embeddings(names)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))
+        },
+        device,
+    )?;
     Ok((init, selected))
 }
 

@@ -101,3 +101,9 @@ pub enum MetricError {
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
 }
+
+impl From<MetricError> for crate::pipeline::Error {
+    fn from(e: MetricError) -> Self {
+        crate::pipeline::Error::Other(Box::new(e))
+    }
+}

@@ -11,6 +11,7 @@ pub mod init;
 pub mod interp;
 pub mod mlp;
 pub mod norm;
+pub mod transformer;
 
 use candle_core::{Result, Tensor, D};
 

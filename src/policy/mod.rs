@@ -9,7 +9,14 @@
 //! |---|---|
 //! | [`fixed`] | the scripted expert, zero and random policies |
 
+pub mod export;
 pub mod fixed;
+pub mod gmm;
+pub mod head;
+pub mod mask_encoding;
+pub mod net;
+pub mod normalize;
+pub mod visual;
 
 pub use crate::envs::Observation;
 
@@ -37,4 +44,16 @@ pub enum PolicyError {
     },
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),
+}
+
+impl From<crate::envs::EnvError> for crate::pipeline::Error {
+    fn from(e: crate::envs::EnvError) -> Self {
+        crate::pipeline::Error::Other(Box::new(e))
+    }
+}
+
+impl From<PolicyError> for crate::pipeline::Error {
+    fn from(e: PolicyError) -> Self {
+        crate::pipeline::Error::Other(Box::new(e))
+    }
 }

@@ -35,6 +35,56 @@ pub struct SlotInit {
     pub mask: Tensor,
 }
 
+impl SlotInit {
+    /// The one noun → initial-slot path of stage 1, object discovery and stage 2: per batch
+    /// item the nouns its first slots are conditioned on (at most `k`, in slot order; from
+    /// `data::nouns_select` or an instruction's nouns), each embedded by `embed` (CLIP text,
+    /// `(n, E)` for n nouns; computed or read from a cache), zero rows and mask 0 for the free
+    /// slots.
+    pub fn from_nouns(
+        nouns: &[Vec<String>],
+        k: usize,
+        text_dim: usize,
+        mut embed: impl FnMut(&[&str]) -> Result<Tensor>,
+        device: &candle_core::Device,
+    ) -> Result<Self> {
+        let mut texts = Vec::with_capacity(nouns.len());
+        let mut mask = Vec::with_capacity(nouns.len() * k);
+        for item in nouns {
+            if item.len() > k {
+                candle_core::bail!(
+                    "{} nouns ({}) for {k} slots: select at most K first",
+                    item.len(),
+                    item.join(", ")
+                );
+            }
+            let mut rows = Vec::with_capacity(k);
+            if !item.is_empty() {
+                let names: Vec<&str> = item.iter().map(String::as_str).collect();
+                let emb = embed(&names)?;
+                for j in 0..names.len() {
+                    rows.push(emb.get(j)?);
+                }
+            }
+            for _ in rows.len()..k {
+                rows.push(Tensor::zeros(text_dim, candle_core::DType::F32, device)?);
+            }
+            texts.push(Tensor::stack(&rows, 0)?);
+            mask.extend((0..k).map(|j| (j < item.len()) as u8 as f32));
+        }
+        Ok(Self {
+            text: Tensor::stack(&texts, 0)?,
+            mask: Tensor::from_vec(mask, (nouns.len(), k), device)?,
+        })
+    }
+}
+
+/// The generator that draws which nouns condition item `key` (a step, an image index) of a run
+/// seeded `seed`: one mixing for every caller, so a run and its resumption draw the same nouns.
+pub fn noun_rng(seed: u64, key: u64) -> Rng {
+    Rng::stream(seed ^ key.wrapping_mul(0x9E37_79B9), "nouns")
+}
+
 #[derive(Debug, Clone)]
 pub enum Conditioning {
     Nouns {

@@ -15,7 +15,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
-pub use conditioning::{Conditioning, ConditioningKind, SlotInit};
+pub use conditioning::{noun_rng, Conditioning, ConditioningKind, SlotInit};
 pub use decoder::MlpDecoder;
 pub use losses::{LossConfig, StormLosses};
 pub use slot_attention::SlotAttention;

@@ -3,5 +3,13 @@
 
 pub mod clip_grad;
 pub mod optim;
+pub mod policy;
 pub mod pretrain;
+pub mod run;
 pub mod schedule;
+
+impl From<crate::viz::VizError> for crate::pipeline::Error {
+    fn from(e: crate::viz::VizError) -> Self {
+        crate::pipeline::Error::Other(Box::new(e))
+    }
+}

@@ -16,7 +16,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::{load_varmap, varmap_tensors, RunDir};
+use crate::checkpoint::RunDir;
 use crate::data::feature_cache::FeatureCache;
 use crate::data::image::RgbImage;
 use crate::data::nouns_select::select_nouns;
@@ -25,15 +25,17 @@ use crate::eval::discovery::{score_batch, DiscoveryConfig};
 use crate::eval::{MetricAccumulator, MetricSummary};
 use crate::nn::init::trainable;
 use crate::pipeline::{export_module, FrozenModels, ModelsConfig, ModuleInfo};
-use crate::slots::{LossConfig, SlotInit, SlotsConfig, StormModule};
+use crate::slots::{noun_rng, LossConfig, SlotInit, SlotsConfig, StormModule};
 use crate::train::clip_grad::clip_grad_norm;
-use crate::train::optim::{AdamW, AdamWConfig};
-use crate::train::schedule::{warmup_cosine, ScheduleConfig};
+use crate::train::optim::AdamW;
+use crate::train::run::{new_adamw, resume, save, Cursor, Trained};
+use crate::train::schedule::warmup_cosine;
 use crate::util::log::MetricsLog;
 use crate::util::rng::Rng;
 use crate::viz::Recorder;
 
 pub use crate::pipeline::{Error, Result};
+pub use crate::train::run::{OptimConfig, RunConfig};
 
 fn err(msg: impl Into<String>) -> Error {
     msg.into().into()
@@ -66,31 +68,6 @@ pub struct DataConfig {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct OptimConfig {
-    pub batch_size: usize,
-    pub steps: u64,
-    /// Gradient-norm clip (paper setup: 1.0).
-    pub clip_grad: f64,
-    pub schedule: ScheduleConfig,
-    #[serde(default)]
-    pub adamw: AdamWConfig,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct RunConfig {
-    pub seed: u64,
-    pub checkpoint_every: u64,
-    /// 0 = validate only at the end.
-    #[serde(default)]
-    pub validate_every: u64,
-    /// Feature cache folder (default: `<data>/.storm-cache`).
-    #[serde(default)]
-    pub cache_dir: Option<PathBuf>,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
 pub struct PretrainConfig {
     pub data: DataConfig,
     pub models: ModelsConfig,
@@ -104,9 +81,7 @@ pub struct PretrainConfig {
 impl PretrainConfig {
     pub fn validate(&self) -> Result<()> {
         self.slots.validate().map_err(err)?;
-        if self.optim.batch_size == 0 {
-            return Err(err("optim.batch_size must be positive"));
-        }
+        self.optim.validate("optim")?;
         if self.run.checkpoint_every == 0 {
             return Err(err("run.checkpoint_every must be positive"));
         }
@@ -142,8 +117,8 @@ pub struct PretrainOptions {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainState {
     pub step: u64,
-    pub epoch: u64,
-    pub pos: usize,
+    #[serde(flatten)]
+    pub cursor: Cursor,
     pub noise_rng: Rng,
 }
 
@@ -324,57 +299,35 @@ pub fn make_batch(
     let e = frozen.models.widths().2;
     let mut feats = Vec::with_capacity(idx.len());
     let mut clips = Vec::with_capacity(idx.len());
-    let mut texts = Vec::with_capacity(idx.len());
-    let mut mask = Vec::with_capacity(idx.len() * k);
-    let mut rng = Rng::stream(seed ^ step.wrapping_mul(0x9E37_79B9), "nouns");
+    let mut nouns = Vec::with_capacity(idx.len());
+    // One generator per step (not per image), as runs before this refactor drew them.
+    let mut rng = noun_rng(seed, step);
     for &i in idx {
         let s = scenes[i];
         feats.push(frozen.feature_cache.get(&s.id, "dinov2", device)?);
         clips.push(frozen.feature_cache.get(&s.id, "clip", device)?);
-        let chosen = select_nouns(&s.names, k, &mut rng).names;
-        let mut rows = Vec::with_capacity(k);
-        for noun in &chosen {
-            rows.push(frozen.text_cache.get(noun, "embeds", device)?);
-        }
-        for _ in chosen.len()..k {
-            rows.push(Tensor::zeros(e, DType::F32, device)?);
-        }
-        texts.push(Tensor::stack(&rows, 0)?);
-        mask.extend((0..k).map(|j| if j < chosen.len() { 1f32 } else { 0f32 }));
+        nouns.push(select_nouns(&s.names, k, &mut rng).names);
     }
+    let init = SlotInit::from_nouns(
+        &nouns,
+        k,
+        e,
+        |names| {
+            let rows = names
+                .iter()
+                .map(|n| frozen.text_cache.get(n, "embeds", device))
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+            Tensor::stack(&rows, 0)
+        },
+        device,
+    )?;
     Ok(Batch {
         ids: idx.iter().map(|&i| scenes[i].id.clone()).collect(),
         features: Tensor::stack(&feats, 0)?,
         dense_clip: Tensor::stack(&clips, 0)?,
-        init: SlotInit {
-            text: Tensor::stack(&texts, 0)?,
-            mask: Tensor::from_vec(mask, (idx.len(), k), device)?,
-        },
+        init,
     })
-}
-
-/// The permutation of epoch `epoch`: a function of the seed alone, so the cursor is two numbers.
-fn epoch_order(n: usize, seed: u64, epoch: u64) -> Vec<usize> {
-    use rand::seq::SliceRandom;
-    let mut order: Vec<usize> = (0..n).collect();
-    order.shuffle(&mut Rng::stream(
-        seed ^ epoch.wrapping_mul(0xD1B5_4A32_D192_ED03),
-        "data",
-    ));
-    order
-}
-
-/// The next batch's indices; full batches only (a short tail starts the next epoch).
-fn next_indices(state: &mut TrainState, n: usize, batch: usize, seed: u64) -> Vec<usize> {
-    let b = batch.min(n);
-    if state.pos + b > n {
-        state.epoch += 1;
-        state.pos = 0;
-    }
-    let order = epoch_order(n, seed, state.epoch);
-    let idx = order[state.pos..state.pos + b].to_vec();
-    state.pos += b;
-    idx
 }
 
 /// Loss values of one step, for logs.
@@ -582,19 +535,23 @@ pub fn train(
         &cfg.slots,
         trainable(&map, Rng::stream(cfg.run.seed, "init"), device),
     )?;
-    let mut opt = AdamW::new(&map, cfg.optim.adamw.clone())?;
+    let mut opt = new_adamw(&map, &cfg.optim)?;
     let mut state = TrainState {
         step: 0,
-        epoch: 0,
-        pos: 0,
+        cursor: Cursor::default(),
         noise_rng: Rng::stream(cfg.run.seed, "slot-noise"),
     };
     if opts.resume {
-        let dir = run.latest()?;
-        let ck = RunDir::load::<TrainState>(&dir, device)?;
-        load_varmap(&map, &ck.model, &dir.join("model.safetensors"))?;
-        opt.load_state(&ck.optim, ck.state.step)?;
-        state = ck.state;
+        state = resume(
+            run,
+            &mut [Trained {
+                name: "",
+                map: &map,
+                opt: &mut opt,
+            }],
+            |s: &TrainState| s.step,
+            device,
+        )?;
     }
     run.write_config(cfg)?;
     let mut log = MetricsLog::open(&run.metrics_path(), opts.resume.then_some(state.step))?;
@@ -607,22 +564,22 @@ pub fn train(
     let (mut first, mut last) = (None, None);
     let t0 = Instant::now();
     let start = state.step;
-    let save = |state: &TrainState, opt: &AdamW| -> Result<()> {
-        run.save(
+    let checkpoint = |state: &TrainState, opt: &mut AdamW| -> Result<()> {
+        save(
+            run,
             state.step,
-            &varmap_tensors(&map),
-            &opt.state_tensors(),
+            &[Trained {
+                name: "",
+                map: &map,
+                opt,
+            }],
             state,
-        )?;
-        Ok(())
+        )
     };
     while state.step < end {
-        let idx = next_indices(
-            &mut state,
-            train_scenes.len(),
-            cfg.optim.batch_size,
-            cfg.run.seed,
-        );
+        let idx = state
+            .cursor
+            .next_batch(train_scenes.len(), cfg.optim.batch_size, cfg.run.seed);
         let batch = make_batch(
             frozen,
             train_scenes,
@@ -648,7 +605,7 @@ pub fn train(
         log.write(&serde_json::json!({
             "step": state.step, "lr": lr, "loss": stats.total, "l_rec": stats.l_rec, "l_sem": stats.l_sem,
             "l_pen": stats.l_pen, "usage_entropy": stats.usage_entropy, "grad_norm": stats.grad_norm,
-            "epoch": state.epoch, "it_per_s": rate,
+            "epoch": state.cursor.epoch, "it_per_s": rate,
         }))?;
         bar.set_message(format!(
             "pretrain loss {:.4} rec {:.4} sem {:.3} pen {:.3}",
@@ -666,7 +623,7 @@ pub fn train(
             }
         }
         if state.step % cfg.run.checkpoint_every == 0 {
-            save(&state, &opt)?;
+            checkpoint(&state, &mut opt)?;
         }
         if cfg.run.validate_every > 0
             && state.step % cfg.run.validate_every == 0
@@ -681,7 +638,7 @@ pub fn train(
     }
     bar.finish_and_clear();
     if state.step % cfg.run.checkpoint_every != 0 || state.step == 0 {
-        save(&state, &opt)?;
+        checkpoint(&state, &mut opt)?;
     }
     let val = validate_losses(&module, frozen, val_scenes, cfg, device)?;
     let discovery = validate_discovery(&module, frozen, val_scenes, cfg, device)?;
@@ -704,6 +661,8 @@ pub fn train(
             slots: cfg.slots.clone(),
             models: cfg.models.clone(),
             step: state.step,
+            loss: Some(cfg.loss.clone()),
+            fingerprints: Some(frozen.models.fingerprints()?),
         },
     )?;
     Ok(RunSummary {

@@ -1,0 +1,1086 @@
+//! Stage 2 (paper §III-C, §IV-B): joint slot–policy training. The policy learns by imitation
+//! on slots the module produces from frozen DINOv2 features of the demonstration frames; the
+//! imitation loss is stopped at the slots, and the module is refined in parallel by its own
+//! stage-1 loss on the robot frames at a small learning rate (1e-5), with its own optimiser.
+//! DINOv2 stays frozen, so its features (and dense CLIP's, for `l_sem`) are computed once into
+//! the feature cache and reused across epochs and runs.
+//!
+//! [`prepare`] reads and checks the demonstrations, fills the cache and fits the normalisers;
+//! [`Trainer::new`] builds the models (from a stage-1 run for `storm`, `storm-frozen` and
+//! `dinosaur`); [`Trainer::step`] is one update of both; [`train`] loops, logs, checkpoints
+//! (both models, both optimisers, data cursor, RNGs) and exports the policy folder.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use serde::{Deserialize, Serialize};
+
+use crate::checkpoint::{varmap_tensors, RunDir};
+use crate::data::episodes::EpisodeStore;
+use crate::data::feature_cache::FeatureCache;
+use crate::data::image::RgbImage;
+use crate::data::nouns_select::select_nouns;
+use crate::data::windows::{WindowIndex, WindowSpec};
+use crate::nn::init::trainable;
+use crate::nn::transformer::Dropout;
+use crate::pipeline::{
+    export_module, load_module, BackboneOverrides, FrozenModels, ModelsConfig, ModuleInfo,
+};
+use crate::policy::export::{PolicyInfo, POLICY_FORMAT};
+use crate::policy::mask_encoding::MaskEncoder;
+use crate::policy::net::{PolicyConfig, PolicyInput, PolicyNet, Widths};
+use crate::policy::normalize::{Normalizer, Stats};
+use crate::policy::visual::{pooled_patches, state_tokens, VisualKind, STATE_TOKEN, STATE_TOKENS};
+use crate::slots::{noun_rng, LossConfig, SlotInit, SlotsConfig, StormModule};
+use crate::train::clip_grad::clip_grad_norm;
+use crate::train::optim::AdamW;
+use crate::train::run::{new_adamw, resume, save, Cursor, OptimConfig, RunConfig, Trained};
+use crate::train::schedule::warmup_cosine;
+use crate::util::log::MetricsLog;
+use crate::util::rng::Rng;
+use crate::viz::Recorder;
+
+pub use crate::pipeline::{Error, Result};
+
+fn err(msg: impl Into<String>) -> Error {
+    Error::Invalid(msg.into())
+}
+
+/// `[refine]`: the slot module's optimiser in stage 2 (paper: lr 1e-5, "all other
+/// hyperparameters of the visual module unchanged"): the policy's schedule shape and clipping,
+/// at this peak learning rate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RefineConfig {
+    pub lr: f64,
+}
+
+impl Default for RefineConfig {
+    fn default() -> Self {
+        Self { lr: 1e-5 }
+    }
+}
+
+/// A `storm train-policy` config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyTrainConfig {
+    /// Backbones. With `--module`, the module's own; a config that names others is refused.
+    #[serde(default)]
+    pub models: Option<ModelsConfig>,
+    /// The fresh module of `slots-scratch` (backbone widths filled in).
+    #[serde(default)]
+    pub slots: Option<SlotsConfig>,
+    /// The objective of `slots-scratch`'s module (default: the paper's).
+    #[serde(default)]
+    pub loss: Option<LossConfig>,
+    #[serde(default)]
+    pub policy: PolicyConfig,
+    pub optim: OptimConfig,
+    #[serde(default)]
+    pub refine: RefineConfig,
+    pub run: RunConfig,
+}
+
+impl PolicyTrainConfig {
+    pub fn validate(&self) -> Result<()> {
+        self.policy.validate().map_err(err)?;
+        self.optim.validate("optim")?;
+        if self.run.checkpoint_every == 0 {
+            return Err(err("run.checkpoint_every must be positive"));
+        }
+        if !(self.refine.lr.is_finite() && self.refine.lr >= 0.0) {
+            return Err(err(format!(
+                "refine.lr must be >= 0, got {}",
+                self.refine.lr
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What `storm train-policy` was asked beyond the config.
+#[derive(Debug, Clone, Default)]
+pub struct PolicyTrainOptions {
+    pub resume: bool,
+    pub stop_at: Option<u64>,
+    pub quiet: bool,
+    pub rerun: Option<PathBuf>,
+    /// The stage-1 run (`storm pretrain --out`) whose module the slot-based models start from.
+    pub module: Option<PathBuf>,
+    pub backbones: BackboneOverrides,
+}
+
+/// The demonstrations in memory: per frame proprio, privileged state, frozen features; per step
+/// actions; all episodes laid end to end.
+pub struct Demos {
+    pub root: PathBuf,
+    pub env: String,
+    pub camera: String,
+    pub cameras: Vec<String>,
+    pub frame_hw: (usize, usize),
+    pub index: WindowIndex,
+    /// Per episode: task, instruction, seed.
+    pub episodes: Vec<(String, String, u64)>,
+    /// `(frames, P)` raw.
+    pub proprio: Vec<Vec<f32>>,
+    pub actions: Vec<Vec<f32>>,
+    pub state: Vec<Vec<f64>>,
+    /// `(frames, N, F)` DINOv2 and `(frames, N, E)` dense CLIP, when the visual model needs them.
+    pub features: Option<Tensor>,
+    pub dense_clip: Option<Tensor>,
+    /// One frame's image per episode (the first), for recordings.
+    pub first_images: Vec<RgbImage>,
+}
+
+fn tensor_rows<T: candle_core::WithDType>(
+    t: &Tensor,
+    path: &Path,
+    name: &str,
+) -> Result<Vec<Vec<T>>> {
+    t.to_dtype(T::DTYPE)
+        .and_then(|t| t.to_vec2::<T>())
+        .map_err(|e| Error::File {
+            path: path.to_path_buf(),
+            message: format!("`{name}`: {e}"),
+        })
+}
+
+/// Read every episode of `root`, check they agree with each other and with the policy, and fill
+/// the frame feature cache for the visual model.
+pub fn load_demos(
+    root: &Path,
+    cfg: &PolicyTrainConfig,
+    models: &FrozenModels,
+    cache_root: &Path,
+    device: &Device,
+    quiet: bool,
+) -> Result<Demos> {
+    let store = EpisodeStore::open(root)?;
+    if store.is_empty() {
+        return Err(err(format!(
+            "{}: no episodes (collect some with `storm collect`)",
+            root.display()
+        )));
+    }
+    let cameras = store.info.cameras.clone();
+    let camera = match &cfg.policy.camera {
+        Some(c) => c.clone(),
+        None => cameras
+            .first()
+            .cloned()
+            .ok_or_else(|| err(format!("{}: the dataset records no camera", root.display())))?,
+    };
+    let vk = cfg.policy.visual;
+    let h = cfg.policy.history;
+    let mut lengths = Vec::new();
+    let mut episodes = Vec::new();
+    let (mut proprio, mut actions, mut state) = (Vec::new(), Vec::new(), Vec::new());
+    let mut first_images = Vec::new();
+    let mut frame_ids = Vec::new();
+    let mut images_by_id: HashMap<String, RgbImage> = HashMap::new();
+    let mut frame_hw = None;
+    let needs_images = vk.needs_features();
+    let mut action_dim = None;
+    for (i, entry) in store.entries.iter().enumerate() {
+        let path = root.join(&entry.file);
+        let ep = store.load(i)?;
+        let acts: Vec<Vec<f32>> = tensor_rows(ep.actions()?, &path, "action")?;
+        let props: Vec<Vec<f32>> = tensor_rows(ep.proprio()?, &path, "observation.state")?;
+        let len = acts.len();
+        if len < h {
+            return Err(Error::File {
+                path,
+                message: format!("episode of {len} steps is shorter than policy.history = {h}"),
+            });
+        }
+        let a = acts[0].len();
+        match action_dim {
+            None => action_dim = Some(a),
+            Some(d) if d != a => {
+                return Err(Error::File {
+                    path,
+                    message: format!("field `action` has {a} values per step, earlier episodes have {d}: one dataset, one action size"),
+                })
+            }
+            _ => {}
+        }
+        if props.len() != len {
+            return Err(Error::File {
+                path,
+                message: format!(
+                    "`observation.state` has {} steps, `action` {len}",
+                    props.len()
+                ),
+            });
+        }
+        let st: Vec<Vec<f64>> = tensor_rows(
+            ep.tensor("observation.environment_state")?,
+            &path,
+            "observation.environment_state",
+        )?;
+        if vk == VisualKind::State {
+            if let Some(s) = st.first() {
+                state_tokens(s).map_err(|m| Error::File {
+                    path: path.clone(),
+                    message: m,
+                })?;
+            }
+        }
+        let imgs = ep.images(&camera).map_err(|_| Error::File {
+            path: path.clone(),
+            message: format!(
+                "no camera `{camera}` (field `observation.images.{camera}`); this dataset has {}",
+                cameras.join(", ")
+            ),
+        })?;
+        let (t, ih, iw, _) = imgs.dims4()?;
+        frame_hw.get_or_insert((ih, iw));
+        let data: Vec<u8> = imgs.flatten_all()?.to_vec1()?;
+        let per = ih * iw * 3;
+        for k in 0..t.min(len) {
+            let id = format!("{}/{}/{}/{k}", ep.meta.task, ep.meta.slot, ep.meta.seed);
+            if needs_images || k == 0 {
+                let img = RgbImage {
+                    width: iw,
+                    height: ih,
+                    data: data[k * per..(k + 1) * per].to_vec(),
+                };
+                if k == 0 {
+                    first_images.push(img.clone());
+                }
+                if needs_images {
+                    images_by_id.insert(id.clone(), img);
+                }
+            }
+            frame_ids.push(id);
+        }
+        lengths.push(len);
+        episodes.push((
+            ep.meta.task.clone(),
+            ep.meta.instruction.clone(),
+            ep.meta.seed,
+        ));
+        proprio.extend(props);
+        actions.extend(acts);
+        state.extend(st);
+    }
+    let (features, dense_clip) = if needs_images {
+        let key = serde_json::json!({
+            "kind": "stage2-frames", "camera": camera,
+            "dinov2": models.dinov2_weights.fingerprint()?, "clip": models.clip_weights.fingerprint()?,
+            "image_size": models.grid, "clip_size": models.clip_size,
+            "pos_interp": format!("{:?}", models.dinov2.cfg.hidden_size),
+            "demos": root.canonicalize().unwrap_or_else(|_| root.to_path_buf()).display().to_string(),
+        });
+        let mut cache = FeatureCache::open(cache_root, &key)?;
+        let bar = crate::util::progress::bar(
+            cache.missing(&frame_ids).len() as u64,
+            "caching frame features",
+        );
+        if quiet {
+            bar.finish_and_clear();
+        }
+        let with_clip = vk.uses_slots();
+        cache.fill(
+            &frame_ids,
+            cfg.models.as_ref().map_or(16, |m| m.feature_batch),
+            |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
+                let imgs: Vec<&RgbImage> = chunk.iter().map(|id| &images_by_id[id]).collect();
+                let dino = models.dinov2_features(&imgs, device)?;
+                let clip = if with_clip {
+                    Some(models.clip_features(&imgs, device)?)
+                } else {
+                    None
+                };
+                (0..chunk.len())
+                    .map(|i| {
+                        let mut m = HashMap::from([("dinov2".to_string(), dino.get(i)?)]);
+                        if let Some(c) = &clip {
+                            m.insert("clip".to_string(), c.get(i)?);
+                        }
+                        Ok(m)
+                    })
+                    .collect()
+            },
+            |n| bar.inc(n as u64),
+        )?;
+        bar.finish_and_clear();
+        let get = |field: &str| -> Result<Tensor> {
+            let rows = frame_ids
+                .iter()
+                .map(|id| cache.get(id, field, device))
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            Ok(Tensor::stack(&rows, 0)?.to_dtype(DType::F32)?)
+        };
+        (
+            Some(get("dinov2")?),
+            if with_clip { Some(get("clip")?) } else { None },
+        )
+    } else {
+        (None, None)
+    };
+    Ok(Demos {
+        root: root.to_path_buf(),
+        env: store.info.env.clone(),
+        camera,
+        cameras,
+        frame_hw: frame_hw.unwrap_or((0, 0)),
+        index: WindowIndex::new(
+            &lengths,
+            WindowSpec {
+                history: h,
+                chunk: cfg.policy.chunk,
+            },
+        ),
+        episodes,
+        proprio,
+        actions,
+        state,
+        features,
+        dense_clip,
+        first_images,
+    })
+}
+
+/// Resumable position of a stage-2 run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyTrainState {
+    pub step: u64,
+    pub cursor: Cursor,
+    /// Slot-initialisation noise (shared-Gaussian modules) and dropout masks.
+    pub noise_rng: Rng,
+    pub dropout_rng: Rng,
+}
+
+/// Losses and norms of one step.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct PolicyStepStats {
+    pub policy_loss: f64,
+    pub refine_loss: Option<f64>,
+    pub l_rec: Option<f64>,
+    pub l_sem: Option<f64>,
+    pub l_pen: Option<f64>,
+    pub grad_norm: f64,
+    pub refine_grad_norm: Option<f64>,
+}
+
+/// The models of a run and everything a step needs besides the batch.
+pub struct Trainer {
+    pub cfg: PolicyTrainConfig,
+    pub vk: VisualKind,
+    pub policy_map: VarMap,
+    pub net: PolicyNet,
+    pub mask_encoder: MaskEncoder,
+    pub module_map: VarMap,
+    pub module: Option<StormModule>,
+    pub slots_cfg: Option<SlotsConfig>,
+    pub loss_cfg: LossConfig,
+    pub grid: (usize, usize),
+    pub action_norm: Normalizer,
+    pub proprio_norm: Normalizer,
+    /// Instruction → its task embedding `(E)` and its noun embeddings.
+    pub task_emb: HashMap<String, Tensor>,
+    pub noun_emb: HashMap<String, Tensor>,
+    pub nouns: BTreeMap<String, Vec<String>>,
+    /// Per-frame visual tokens computed once (frozen visual models): `(frames, V, C)`.
+    pub fixed_tokens: Option<Tensor>,
+    pub policy_opt: AdamW,
+    pub module_opt: Option<AdamW>,
+    pub models_cfg: ModelsConfig,
+    pub device: Device,
+}
+
+/// A batch of windows.
+pub struct PolicyBatch {
+    pub frames: Vec<usize>,
+    /// Instruction per frame (B·T).
+    pub frame_instructions: Vec<String>,
+    pub input_proprio: Tensor,
+    pub task: Tensor,
+    pub actions: Tensor,
+    pub pad: Tensor,
+}
+
+impl Trainer {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        cfg: &PolicyTrainConfig,
+        demos: &Demos,
+        models: &FrozenModels,
+        models_cfg: &ModelsConfig,
+        module: Option<LoadedModule>,
+        nouns: &BTreeMap<String, Vec<String>>,
+        device: &Device,
+    ) -> Result<Self> {
+        let vk = cfg.policy.visual;
+        let seed = cfg.run.seed;
+        let e = models.widths().2;
+        let grid = models.grid;
+        // The slot module: the stage-1 one, or a fresh one for slots-scratch.
+        let (module_map, module, slots_cfg, loss_cfg) = if vk.needs_pretrained() {
+            let (m, map, info) = module.ok_or_else(|| {
+                err(format!("visual = \"{vk}\" starts from a stage-1 module: pass --module RUN (a `storm pretrain` run folder)"))
+            })?;
+            let want = match vk {
+                VisualKind::Dinosaur => crate::slots::ConditioningKind::SharedGaussian,
+                _ => crate::slots::ConditioningKind::Nouns,
+            };
+            if info.slots.conditioning != want {
+                return Err(err(format!(
+                    "visual = \"{vk}\" needs a module with slots.conditioning = {:?}, --module has {:?} (dinosaur: `storm pretrain --config configs/pretrain-dinosaur-cpu.toml`)",
+                    want, info.slots.conditioning
+                )));
+            }
+            (
+                map,
+                Some(m),
+                Some(info.slots.clone()),
+                info.loss.clone().unwrap_or_default(),
+            )
+        } else if vk == VisualKind::SlotsScratch {
+            let mut s = cfg.slots.clone().ok_or_else(|| {
+                err("visual = \"slots-scratch\" builds a fresh module: the config needs a [slots] section")
+            })?;
+            models.resolve_slots(&mut s)?;
+            let map = VarMap::new();
+            let m = StormModule::new(
+                &s,
+                trainable(&map, Rng::stream(seed, "module-init"), device),
+            )?;
+            (map, Some(m), Some(s), cfg.loss.clone().unwrap_or_default())
+        } else {
+            (VarMap::new(), None, None, LossConfig::default())
+        };
+        let policy_map = VarMap::new();
+        let pvb = trainable(&policy_map, Rng::stream(seed, "policy-init"), device);
+        let mask_encoder =
+            MaskEncoder::new(cfg.policy.mask_encoding, grid, pvb.pp("mask_encoder"))?;
+        let action_dim = demos.actions[0].len();
+        let proprio_dim = demos.proprio[0].len();
+        let (visual_tokens, visual_dim) = match vk {
+            _ if vk.uses_slots() => {
+                let s = slots_cfg.as_ref().expect("slot module");
+                (s.num_slots, s.slot_dim + cfg.policy.mask_encoding.dim())
+            }
+            VisualKind::Dinov2 => (cfg.policy.dinov2_grid.pow(2), models.widths().0 + 2),
+            VisualKind::State => (STATE_TOKENS, STATE_TOKEN),
+            _ => (0, 0),
+        };
+        let widths = Widths {
+            visual_tokens,
+            visual_dim,
+            proprio_dim,
+            text_dim: e,
+            action_dim,
+        };
+        let net = PolicyNet::new(&cfg.policy, widths, pvb.pp("net"))?;
+        let action_norm = Normalizer::new(
+            cfg.policy.action_norm,
+            Stats::of(demos.actions.iter().map(Vec::as_slice)).expect("episodes are not empty"),
+        );
+        let proprio_norm = Normalizer::new(
+            cfg.policy.proprio_norm,
+            Stats::of(demos.proprio.iter().map(Vec::as_slice)).expect("episodes are not empty"),
+        );
+        // Text: every instruction's embedding and every noun's.
+        let mut task_emb = HashMap::new();
+        let mut noun_emb = HashMap::new();
+        for (_, instr, _) in &demos.episodes {
+            if !task_emb.contains_key(instr) {
+                task_emb.insert(instr.clone(), models.text_embeddings(&[instr])?.get(0)?);
+            }
+            let ns = nouns
+                .get(instr)
+                .ok_or_else(|| err(format!("no nouns given for instruction {instr:?}")))?;
+            for n in ns {
+                if !noun_emb.contains_key(n) {
+                    noun_emb.insert(n.clone(), models.text_embeddings(&[n])?.get(0)?);
+                }
+            }
+        }
+        let policy_opt = new_adamw(&policy_map, &cfg.optim)?;
+        let module_opt = if vk.trains_module() {
+            Some(new_adamw(&module_map, &cfg.optim)?)
+        } else {
+            None
+        };
+        let mut t = Self {
+            cfg: cfg.clone(),
+            vk,
+            policy_map,
+            net,
+            mask_encoder,
+            module_map,
+            module,
+            slots_cfg,
+            loss_cfg,
+            grid,
+            action_norm,
+            proprio_norm,
+            task_emb,
+            noun_emb,
+            nouns: nouns.clone(),
+            fixed_tokens: None,
+            policy_opt,
+            module_opt,
+            models_cfg: models_cfg.clone(),
+            device: device.clone(),
+        };
+        t.fixed_tokens = t.precompute_tokens(demos)?;
+        Ok(t)
+    }
+
+    /// Visual tokens that never change during training, computed once for every frame.
+    fn precompute_tokens(&self, demos: &Demos) -> Result<Option<Tensor>> {
+        Ok(match self.vk {
+            VisualKind::Dinov2 => Some(pooled_patches(
+                demos.features.as_ref().expect("features"),
+                self.grid,
+                self.cfg.policy.dinov2_grid,
+            )?),
+            VisualKind::State => {
+                let rows: Vec<f32> = demos
+                    .state
+                    .iter()
+                    .map(|s| state_tokens(s).map_err(err))
+                    .collect::<Result<Vec<_>>>()?
+                    .concat();
+                Some(Tensor::from_vec(
+                    rows,
+                    (demos.state.len(), STATE_TOKENS, STATE_TOKEN),
+                    &self.device,
+                )?)
+            }
+            VisualKind::StormFrozen => {
+                let feats = demos.features.as_ref().expect("features");
+                let n = feats.dim(0)?;
+                let instr = frame_instructions(demos);
+                let mut out = Vec::new();
+                let mut noise = Rng::stream(self.cfg.run.seed, "frozen-slot-noise");
+                for start in (0..n).step_by(256) {
+                    let len = (n - start).min(256);
+                    let ids: Vec<usize> = (start..start + len).collect();
+                    let init = self.slot_init(
+                        &ids.iter().map(|&i| instr[i].clone()).collect::<Vec<_>>(),
+                        0,
+                    )?;
+                    let o = self.module.as_ref().expect("module").forward(
+                        &feats.narrow(0, start, len)?,
+                        &init,
+                        &mut noise,
+                    )?;
+                    out.push(
+                        self.slot_tokens(&o.slots.detach(), &o.attn_masks.detach())?
+                            .detach(),
+                    );
+                }
+                Some(Tensor::cat(&out, 0)?)
+            }
+            _ => None,
+        })
+    }
+
+    /// Slot initialisation for frames of these instructions: their nouns (at most K, CTRL-O's
+    /// selection) embedded with CLIP text.
+    pub fn slot_init(&self, instructions: &[String], step: u64) -> Result<SlotInit> {
+        let k = self.slots_cfg.as_ref().expect("slot module").num_slots;
+        let mut rng = noun_rng(self.cfg.run.seed, step);
+        let chosen: Vec<Vec<String>> = instructions
+            .iter()
+            .map(|i| select_nouns(&self.nouns[i], k, &mut rng).names)
+            .collect();
+        let e = self
+            .task_emb
+            .values()
+            .next()
+            .expect("an instruction")
+            .dim(0)?;
+        Ok(SlotInit::from_nouns(
+            &chosen,
+            k,
+            e,
+            |names| {
+                let rows: Vec<Tensor> = names.iter().map(|n| self.noun_emb[*n].clone()).collect();
+                Tensor::stack(&rows, 0)
+            },
+            &self.device,
+        )?)
+    }
+
+    /// Slots ⊕ their mask codes, `(n, K, D + c)`.
+    pub fn slot_tokens(&self, slots: &Tensor, masks: &Tensor) -> Result<Tensor> {
+        let code = self.mask_encoder.forward(masks)?;
+        Ok(Tensor::cat(
+            &[slots.clone(), code.to_dtype(slots.dtype())?],
+            2,
+        )?)
+    }
+
+    /// Assemble the batch of windows `idx`.
+    pub fn batch(&self, demos: &Demos, idx: &[usize]) -> Result<PolicyBatch> {
+        let (h, c) = (self.cfg.policy.history, self.cfg.policy.chunk);
+        let instr_of = |ep: usize| demos.episodes[ep].1.clone();
+        let (mut frames, mut frame_instructions) = (Vec::new(), Vec::new());
+        let (mut prop, mut acts, mut pad, mut task) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for &i in idx {
+            let w = demos.index.get(i);
+            let start = demos.index.start(w.episode);
+            for &f in &w.frames {
+                frames.push(start + f);
+                frame_instructions.push(instr_of(w.episode));
+                prop.extend(self.proprio_norm.normalize(&demos.proprio[start + f]));
+            }
+            for (&a, &p) in w.actions.iter().zip(&w.action_is_pad) {
+                acts.extend(self.action_norm.normalize(&demos.actions[start + a]));
+                pad.push(p as u8 as f32);
+            }
+            task.push(self.task_emb[&instr_of(w.episode)].clone());
+        }
+        let b = idx.len();
+        let p = demos.proprio[0].len();
+        let a = demos.actions[0].len();
+        Ok(PolicyBatch {
+            frames,
+            frame_instructions,
+            input_proprio: Tensor::from_vec(prop, (b, h, p), &self.device)?,
+            task: Tensor::stack(&task, 0)?,
+            actions: Tensor::from_vec(acts, (b, c, a), &self.device)?,
+            pad: Tensor::from_vec(pad, (b, c), &self.device)?,
+        })
+    }
+
+    /// The losses of one batch and their gradients, before any update: the policy's (whose
+    /// graph stops at the slots for detached models) and the refinement's.
+    pub fn losses(
+        &self,
+        demos: &Demos,
+        batch: &PolicyBatch,
+        step: u64,
+        noise: &mut Rng,
+        dropout_rng: &mut Rng,
+    ) -> Result<(Tensor, Option<crate::slots::StormLosses>)> {
+        let b = batch.task.dim(0)?;
+        let t = self.cfg.policy.history;
+        let ids = Tensor::from_vec(
+            batch.frames.iter().map(|&f| f as u32).collect::<Vec<_>>(),
+            batch.frames.len(),
+            &self.device,
+        )?;
+        let mut refine = None;
+        let visual = if let Some(fixed) = &self.fixed_tokens {
+            let v = fixed.index_select(&ids, 0)?;
+            let (_, vt, vc) = v.dims3()?;
+            Some(v.reshape((b, t, vt, vc))?)
+        } else if let Some(module) = &self.module {
+            let feats = demos
+                .features
+                .as_ref()
+                .expect("features")
+                .index_select(&ids, 0)?;
+            let init = self.slot_init(&batch.frame_instructions, step)?;
+            let out = module.forward(&feats, &init, noise)?;
+            if self.vk.trains_module() {
+                let clip = demos
+                    .dense_clip
+                    .as_ref()
+                    .expect("dense clip")
+                    .index_select(&ids, 0)?;
+                refine = Some(module.losses(&out, &feats, &clip, &init, &self.loss_cfg)?);
+            }
+            let (slots, masks) = if self.vk.detached() {
+                (out.slots.detach(), out.attn_masks.detach())
+            } else {
+                (out.slots.clone(), out.attn_masks.clone())
+            };
+            let v = self.slot_tokens(&slots, &masks)?;
+            let (_, k, c) = v.dims3()?;
+            Some(v.reshape((b, t, k, c))?)
+        } else {
+            None
+        };
+        let input = PolicyInput {
+            visual,
+            proprio: batch.input_proprio.clone(),
+            task: batch.task.clone(),
+        };
+        let mut dropout = Dropout {
+            p: self.cfg.policy.dropout,
+            rng: dropout_rng,
+        };
+        let loss = self
+            .net
+            .loss(&input, &batch.actions, &batch.pad, Some(&mut dropout))?;
+        Ok((loss, refine))
+    }
+
+    /// Gradients of the policy loss and of the refinement loss, kept apart (for detached
+    /// models); for `slots-scratch` one store of their sum.
+    pub fn gradients(
+        &self,
+        loss: &Tensor,
+        refine: Option<&crate::slots::StormLosses>,
+    ) -> Result<(GradStore, Option<GradStore>)> {
+        if self.vk.detached() {
+            let g = loss.backward()?;
+            let r = refine.map(|r| r.total.backward()).transpose()?;
+            Ok((g, r))
+        } else {
+            let total = match refine {
+                Some(r) => (loss + &r.total)?,
+                None => loss.clone(),
+            };
+            Ok((total.backward()?, None))
+        }
+    }
+
+    /// One update of both models.
+    pub fn step(
+        &mut self,
+        demos: &Demos,
+        idx: &[usize],
+        step: u64,
+        state_noise: &mut Rng,
+        dropout_rng: &mut Rng,
+    ) -> Result<PolicyStepStats> {
+        let total = self.cfg.optim.steps;
+        let lr = warmup_cosine(&self.cfg.optim.schedule, step, total);
+        let batch = self.batch(demos, idx)?;
+        let (loss, refine) = self.losses(demos, &batch, step, state_noise, dropout_rng)?;
+        let (mut g, r) = self.gradients(&loss, refine.as_ref())?;
+        let clip = self.cfg.optim.clip_grad;
+        let grad_norm = clip_grad_norm(&mut g, self.policy_opt.vars(), clip)?;
+        let mut stats = PolicyStepStats {
+            policy_loss: scalar(&loss)?,
+            grad_norm,
+            ..Default::default()
+        };
+        if let Some(l) = &refine {
+            stats.refine_loss = Some(scalar(&l.total)?);
+            stats.l_rec = Some(scalar(&l.l_rec)?);
+            stats.l_sem = Some(scalar(&l.l_sem)?);
+            stats.l_pen = Some(scalar(&l.l_pen)?);
+        }
+        match (&mut self.module_opt, r) {
+            // Detached: the module learns from its own loss only, at the refinement rate.
+            (Some(mopt), Some(mut rg)) => {
+                let rlr =
+                    lr * self.cfg.refine.lr / self.cfg.optim.schedule.lr.max(f64::MIN_POSITIVE);
+                stats.refine_grad_norm = Some(clip_grad_norm(&mut rg, mopt.vars(), clip)?);
+                mopt.apply(&rg, rlr)?;
+            }
+            // slots-scratch: one store; the module trains at the policy's rate.
+            (Some(mopt), None) => {
+                stats.refine_grad_norm = Some(clip_grad_norm(&mut g, mopt.vars(), clip)?);
+                mopt.apply(&g, lr)?;
+            }
+            _ => {}
+        }
+        self.policy_opt.apply(&g, lr)?;
+        Ok(stats)
+    }
+
+    pub fn info(&self, demos: &Demos, models: &FrozenModels, step: u64) -> Result<PolicyInfo> {
+        let mut tasks: Vec<String> = demos.episodes.iter().map(|e| e.0.clone()).collect();
+        tasks.sort();
+        tasks.dedup();
+        let mut demo_seeds: BTreeMap<String, Vec<u64>> = BTreeMap::new();
+        let mut instructions = BTreeMap::new();
+        for (task, instr, seed) in &demos.episodes {
+            demo_seeds.entry(task.clone()).or_default().push(*seed);
+            instructions.insert(task.clone(), instr.clone());
+        }
+        Ok(PolicyInfo {
+            format: POLICY_FORMAT,
+            policy: self.cfg.policy.clone(),
+            widths: self.net.widths,
+            models: self.models_cfg.portable(),
+            fingerprints: models.fingerprints()?,
+            slots: self.slots_cfg.clone(),
+            loss: self.slots_cfg.as_ref().map(|_| self.loss_cfg.clone()),
+            env: demos.env.clone(),
+            tasks,
+            instructions,
+            nouns: self.nouns.clone(),
+            camera: demos.camera.clone(),
+            frame_hw: demos.frame_hw,
+            image_size: demos.frame_hw.0,
+            action_dim: self.net.widths.action_dim,
+            cameras: vec![demos.camera.clone()],
+            action_norm: self.action_norm.clone(),
+            proprio_norm: self.proprio_norm.clone(),
+            demo_seeds,
+            demos: demos.root.clone(),
+            step,
+        })
+    }
+
+    /// Write the policy folder into `dir` (see [`crate::policy::export`]).
+    pub fn export(
+        &self,
+        dir: &Path,
+        demos: &Demos,
+        models: &FrozenModels,
+        step: u64,
+    ) -> Result<()> {
+        crate::util::fs::save_safetensors(
+            &dir.join("policy.safetensors"),
+            &varmap_tensors(&self.policy_map),
+        )?;
+        if let Some(s) = &self.slots_cfg {
+            export_module(
+                dir,
+                &self.module_map,
+                &ModuleInfo {
+                    slots: s.clone(),
+                    models: self.models_cfg.clone(),
+                    step,
+                    loss: Some(self.loss_cfg.clone()),
+                    fingerprints: Some(models.fingerprints()?),
+                },
+            )?;
+        }
+        self.info(demos, models, step)?.write(dir)?;
+        Ok(())
+    }
+}
+
+fn frame_instructions(demos: &Demos) -> Vec<String> {
+    let mut out = Vec::with_capacity(demos.proprio.len());
+    for (e, (_, instr, _)) in demos.episodes.iter().enumerate() {
+        let start = demos.index.start(e);
+        let end = if e + 1 < demos.episodes.len() {
+            demos.index.start(e + 1)
+        } else {
+            demos.index.len()
+        };
+        out.extend(std::iter::repeat_n(instr.clone(), end - start));
+    }
+    out
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+}
+
+/// A stage-1 module loaded with its weights and description.
+pub type LoadedModule = (StormModule, VarMap, ModuleInfo);
+
+/// The models a run uses: the module's own when `--module` is given (a config naming other
+/// backbones is refused), the config's otherwise.
+pub fn resolve_models(
+    cfg: &PolicyTrainConfig,
+    opts: &PolicyTrainOptions,
+    device: &Device,
+) -> Result<(FrozenModels, ModelsConfig, Option<LoadedModule>)> {
+    let vk = cfg.policy.visual;
+    if let (Some(dir), true) = (&opts.module, vk.needs_pretrained()) {
+        let (m, map, info) = load_module(dir, device)?;
+        let models = FrozenModels::load_for(&info, &opts.backbones, device)?;
+        if let Some(c) = &cfg.models {
+            let mine = FrozenModels::load(c, device)?;
+            if mine.fingerprints()? != models.fingerprints()?
+                || c.image_size != info.models.image_size
+            {
+                return Err(err(format!(
+                    "the config's [models] ({}, {}, {} px) are not the backbones the module in {} was trained on ({}, {}, {} px): remove [models] or pass a module trained on them",
+                    c.dinov2, c.clip, c.image_size, dir.display(), info.models.dinov2, info.models.clip, info.models.image_size
+                )));
+            }
+        }
+        let mc = info.models.relocated(&opts.backbones);
+        return Ok((models, mc, Some((m, map, info))));
+    }
+    if opts.module.is_some() && !vk.needs_pretrained() {
+        return Err(err(format!(
+            "visual = \"{vk}\" does not use a stage-1 module: drop --module"
+        )));
+    }
+    let c = cfg.models.clone().ok_or_else(|| {
+        err(format!("visual = \"{vk}\" without --module: the config needs a [models] section naming the backbones"))
+    })?;
+    let c = c.relocated(&opts.backbones);
+    let models = FrozenModels::load(&c, device)?;
+    Ok((models, c, None))
+}
+
+/// The result of a run.
+#[derive(Debug, Clone)]
+pub struct PolicyRunSummary {
+    pub first: Option<PolicyStepStats>,
+    pub last: Option<PolicyStepStats>,
+    pub steps: u64,
+}
+
+/// Train on `demos`, writing everything under `run`, and export the policy there.
+pub fn train(
+    trainer: &mut Trainer,
+    demos: &Demos,
+    models: &FrozenModels,
+    run: &RunDir,
+    opts: &PolicyTrainOptions,
+) -> Result<PolicyRunSummary> {
+    let rec = Recorder::to_file(opts.rerun.as_deref(), "storm-train-policy")?;
+    let cfg = trainer.cfg.clone();
+    let device = trainer.device.clone();
+    let mut state = PolicyTrainState {
+        step: 0,
+        cursor: Cursor::default(),
+        noise_rng: Rng::stream(cfg.run.seed, "slot-noise"),
+        dropout_rng: Rng::stream(cfg.run.seed, "dropout"),
+    };
+    if opts.resume {
+        let Trainer {
+            policy_map,
+            policy_opt,
+            module_map,
+            module_opt,
+            ..
+        } = trainer;
+        let mut models_list = vec![Trained {
+            name: "policy",
+            map: policy_map,
+            opt: policy_opt,
+        }];
+        if let Some(mo) = module_opt.as_mut() {
+            models_list.push(Trained {
+                name: "module",
+                map: module_map,
+                opt: mo,
+            });
+        }
+        state = resume(
+            run,
+            &mut models_list,
+            |s: &PolicyTrainState| s.step,
+            &device,
+        )?;
+    }
+    run.write_config(&cfg)?;
+    let mut log = MetricsLog::open(&run.metrics_path(), opts.resume.then_some(state.step))?;
+    let total = cfg.optim.steps;
+    let end = opts.stop_at.map_or(total, |s| s.min(total));
+    let bar = crate::util::progress::bar(end.saturating_sub(state.step), "train-policy");
+    if opts.quiet {
+        bar.finish_and_clear();
+    }
+    let checkpoint = |state: &PolicyTrainState, t: &mut Trainer| -> Result<()> {
+        let Trainer {
+            policy_map,
+            policy_opt,
+            module_map,
+            module_opt,
+            ..
+        } = t;
+        let mut list = vec![Trained {
+            name: "policy",
+            map: policy_map,
+            opt: policy_opt,
+        }];
+        if let Some(mo) = module_opt.as_mut() {
+            list.push(Trained {
+                name: "module",
+                map: module_map,
+                opt: mo,
+            });
+        }
+        save(run, state.step, &list, state)
+    };
+    let (mut first, mut last) = (None, None);
+    let t0 = Instant::now();
+    let start = state.step;
+    while state.step < end {
+        let idx = state
+            .cursor
+            .next_batch(demos.index.len(), cfg.optim.batch_size, cfg.run.seed);
+        let lr = warmup_cosine(&cfg.optim.schedule, state.step, total);
+        let stats = trainer.step(
+            demos,
+            &idx,
+            state.step,
+            &mut state.noise_rng,
+            &mut state.dropout_rng,
+        )?;
+        if !stats.policy_loss.is_finite() {
+            return Err(err(format!(
+                "policy loss became {} at step {}: lower optim.schedule.lr",
+                stats.policy_loss,
+                state.step + 1
+            )));
+        }
+        state.step += 1;
+        first.get_or_insert(stats);
+        last = Some(stats);
+        let rate = (state.step - start) as f64 / t0.elapsed().as_secs_f64();
+        let mut line = serde_json::json!({
+            "step": state.step, "lr": lr, "policy_loss": stats.policy_loss, "grad_norm": stats.grad_norm,
+            "epoch": state.cursor.epoch, "it_per_s": rate,
+        });
+        if let Some(r) = stats.refine_loss {
+            line["refine_loss"] = r.into();
+            line["l_rec"] = stats.l_rec.into();
+            line["l_sem"] = stats.l_sem.into();
+            line["l_pen"] = stats.l_pen.into();
+            line["refine_grad_norm"] = stats.refine_grad_norm.into();
+            line["refine_lr"] =
+                (lr * cfg.refine.lr / cfg.optim.schedule.lr.max(f64::MIN_POSITIVE)).into();
+        }
+        log.write(&line)?;
+        if rec.is_enabled() {
+            rec.scalar("loss/policy", state.step, stats.policy_loss)?;
+            if let Some(r) = stats.refine_loss {
+                rec.scalar("loss/refine", state.step, r)?;
+            }
+        }
+        bar.set_message(match stats.refine_loss {
+            Some(r) => format!("train-policy loss {:.4} refine {:.4}", stats.policy_loss, r),
+            None => format!("train-policy loss {:.4}", stats.policy_loss),
+        });
+        bar.inc(1);
+        if state.step % cfg.run.checkpoint_every == 0 {
+            checkpoint(&state, trainer)?;
+            record_masks(&rec, trainer, demos, state.step)?;
+        }
+    }
+    bar.finish_and_clear();
+    if state.step % cfg.run.checkpoint_every != 0 || state.step == 0 {
+        checkpoint(&state, trainer)?;
+    }
+    record_masks(&rec, trainer, demos, state.step)?;
+    rec.flush()?;
+    trainer.export(&run.root, demos, models, state.step)?;
+    Ok(PolicyRunSummary {
+        first,
+        last,
+        steps: state.step,
+    })
+}
+
+/// The first episode's first frame and its slot masks to the recording (a no-op when disabled).
+fn record_masks(rec: &Recorder, t: &Trainer, demos: &Demos, step: u64) -> Result<()> {
+    let (Some(module), Some(feats), Some(img), true) = (
+        &t.module,
+        &demos.features,
+        demos.first_images.first(),
+        rec.is_enabled(),
+    ) else {
+        return Ok(());
+    };
+    let init = t.slot_init(&[demos.episodes[0].1.clone()], 0)?;
+    let out = module.forward(
+        &feats.narrow(0, 0, 1)?,
+        &init,
+        &mut Rng::stream(0, "record"),
+    )?;
+    let (gh, gw) = t.grid;
+    let k = out.attn_masks.dim(1)?;
+    let m: Vec<f32> = out.attn_masks.flatten_all()?.to_vec1()?;
+    rec.image("frame/image", step, &img.data, img.height, img.width)?;
+    rec.masks("frame/slot_masks", step, &m, k, gh, gw)?;
+    Ok(())
+}
