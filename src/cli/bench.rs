@@ -14,8 +14,10 @@ use crate::backbones::Backbone;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// What to time: `backbone` (images/s of the frozen encoders) or `pretrain-step` (one stage-1
-    /// training step on cached features, the same sizes as `../shared/bench/torch_storm_step.py`).
+    /// What to time: `backbone` (images/s of the frozen encoders), `pretrain-step` (one stage-1
+    /// training step on cached features, the same sizes as `../shared/bench/torch_storm_step.py`),
+    /// `policy-step` (one stage-2 step per visual model on real demos and cached features) or
+    /// `closed-loop` (one 224² frame → one action at batch 1: backbone, slots, policy).
     pub what: String,
     /// pretrain-step: patches N.
     #[arg(long, default_value_t = 256)]
@@ -44,6 +46,18 @@ pub struct Args {
     /// Models: dinov2-small, dinov2-base, dinov2-large, clip-b16, clip-b16-dense.
     #[arg(long, default_value = "dinov2-small,dinov2-base,clip-b16")]
     pub models: String,
+    /// policy-step: the stage-2 config (its batch, policy and refinement).
+    #[arg(long, default_value = "configs/policy-cpu.toml")]
+    pub config: std::path::PathBuf,
+    /// policy-step: demonstrations to train on.
+    #[arg(long)]
+    pub demos: Option<std::path::PathBuf>,
+    /// policy-step: stage-1 run for the slot-based visual models.
+    #[arg(long)]
+    pub module: Option<std::path::PathBuf>,
+    /// policy-step: visual models, comma-separated.
+    #[arg(long, default_value = "storm,storm-frozen,dinov2,state,none")]
+    pub visual: String,
 }
 
 /// Build a model with random N(0, 0.02) weights: a first pass over a `VarMap` discovers the
@@ -69,7 +83,9 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     match args.what.as_str() {
         "backbone" => backbone(args, device),
         "pretrain-step" => pretrain_step(args, device),
-        other => bail!("unknown benchmark `{other}`: expected `backbone` or `pretrain-step`"),
+        "policy-step" => policy_step(args, device),
+        "closed-loop" => closed_loop(args, device),
+        other => bail!("unknown benchmark `{other}`: expected backbone, pretrain-step, policy-step or closed-loop"),
     }
 }
 
@@ -193,6 +209,167 @@ fn backbone(args: Args, device: &Device) -> Result<()> {
                     "images_per_s": ips, "ms_per_batch": per * 1e3, "threads": threads})
             );
         }
+    }
+    Ok(())
+}
+
+/// One stage-2 training step per visual model, on real demonstrations (features cached first,
+/// as training does; the cache fill is not timed).
+fn policy_step(args: Args, device: &Device) -> Result<()> {
+    use crate::policy::visual::VisualKind;
+    use crate::train::policy::{self, PolicyTrainConfig, PolicyTrainOptions, Trainer};
+    use crate::util::rng::Rng;
+    let Some(demos_dir) = &args.demos else {
+        bail!("bench policy-step needs --demos DIR (and --module RUN for the slot-based models)")
+    };
+    let base: PolicyTrainConfig = crate::util::config::load_toml(&args.config)?;
+    println!("| visual model | batch | ms/step | steps/s |");
+    println!("|---|---|---|---|");
+    for v in args.visual.split(',').map(str::trim) {
+        let vk: VisualKind = v.parse().map_err(|e: String| anyhow::anyhow!(e))?;
+        let mut cfg = base.clone();
+        cfg.policy.visual = vk;
+        cfg.module = if vk.needs_pretrained() {
+            args.module.clone()
+        } else {
+            None
+        };
+        let opts = PolicyTrainOptions::default();
+        let (models, mc, module) = policy::resolve_models(&cfg, &opts, device)?;
+        let cache = cfg
+            .run
+            .cache_dir
+            .clone()
+            .unwrap_or_else(super::pretrain::default_cache_dir);
+        let demos = policy::load_demos(demos_dir, &cfg, &models, &cache, device, true)?;
+        // Fixed nouns (the benchmark needs no Python): the instruction's own words would be parsed
+        // by spaCy in a real run; the count is what costs.
+        let nouns = demos
+            .episodes
+            .iter()
+            .map(|e| {
+                (
+                    e.1.clone(),
+                    vec!["object".to_string(), "robot arm".to_string()],
+                )
+            })
+            .collect();
+        let mut t = Trainer::new(&cfg, &demos, &models, &mc, module, &nouns, device)?;
+        let (mut noise, mut drop) = (Rng::new(1), Rng::new(2));
+        let b = cfg.optim.batch_size.min(demos.index.len());
+        let idx: Vec<usize> = (0..b).map(|i| i * demos.index.len() / b).collect();
+        t.step(&demos, &idx, 0, &mut noise, &mut drop)?; // warm-up
+        let t0 = Instant::now();
+        for i in 0..args.iters {
+            t.step(&demos, &idx, 1 + i as u64, &mut noise, &mut drop)?;
+        }
+        let per = t0.elapsed().as_secs_f64() / args.iters as f64;
+        println!("| {v} | {b} | {:.0} | {:.2} |", per * 1e3, 1.0 / per);
+        eprintln!(
+            "{}",
+            serde_json::json!({"bench": "policy-step", "visual": v, "batch": b, "ms_per_step": per * 1e3,
+                "threads": candle_core::utils::get_num_threads()})
+        );
+    }
+    Ok(())
+}
+
+/// Closed-loop latency at batch 1: one frame through DINOv2 (random weights at the published
+/// size), the STORM module at the paper's size (K 7, slots 256, decoder 3 × 2048) and the
+/// policy of configs/policy-cpu.toml (4-frame history, the other 3 frames' tokens reused, as a
+/// running controller does), split into the three parts.
+fn closed_loop(args: Args, device: &Device) -> Result<()> {
+    use crate::nn::init::trainable;
+    use crate::policy::mask_encoding::MaskEncoder;
+    use crate::policy::net::{PolicyConfig, PolicyInput, PolicyNet, Widths};
+    use crate::slots::{SlotInit, SlotsConfig, StormModule};
+    use crate::util::rng::Rng;
+    println!("| backbone | backbone ms | slots ms | policy ms | total ms |");
+    println!("|---|---|---|---|---|");
+    let pcfg: crate::train::policy::PolicyTrainConfig =
+        crate::util::config::load_toml(&args.config)?;
+    let pcfg: PolicyConfig = pcfg.policy;
+    for name in args
+        .models
+        .split(',')
+        .map(str::trim)
+        .filter(|m| m.starts_with("dinov2-"))
+    {
+        let Some(dcfg) = Dinov2Config::preset(&name["dinov2-".len()..]) else {
+            bail!("unknown model `{name}`");
+        };
+        let dino = random_weights(device, |vb| Dinov2::new(&dcfg, PosInterp::Transformers, vb))?;
+        let grid = dino.patch_grid(args.size, args.size)?;
+        let scfg = SlotsConfig {
+            feature_dim: dcfg.hidden_size,
+            num_patches: grid.0 * grid.1,
+            text_dim: 512,
+            ..SlotsConfig::default()
+        };
+        let map = VarMap::new();
+        let module = StormModule::new(&scfg, trainable(&map, Rng::new(0), device))?;
+        let pmap = VarMap::new();
+        let vb = trainable(&pmap, Rng::new(1), device);
+        let enc = MaskEncoder::new(pcfg.mask_encoding, grid, vb.pp("mask_encoder"))?;
+        let w = Widths {
+            visual_tokens: scfg.num_slots,
+            visual_dim: scfg.slot_dim + pcfg.mask_encoding.dim(),
+            proprio_dim: 4,
+            text_dim: 512,
+            action_dim: 4,
+        };
+        let net = PolicyNet::new(&pcfg, w, vb.pp("net"))?;
+        let init = SlotInit {
+            text: Tensor::randn(0f32, 1.0, (1, scfg.num_slots, 512), device)?,
+            mask: Tensor::from_vec(vec![1f32, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0], (1, 7), device)?,
+        };
+        let x = Tensor::randn(0f32, 1.0, (1, 3, args.size, args.size), device)?;
+        let hist = Tensor::randn(
+            0f32,
+            1.0,
+            (1, pcfg.history - 1, w.visual_tokens, w.visual_dim),
+            device,
+        )?;
+        let mut noise = Rng::new(2);
+        // The frame's tokens are computed once per step; the history's were computed before.
+        let mut one = || -> Result<(f64, f64, f64)> {
+            let t0 = Instant::now();
+            let f = dino.patch_features(&x)?.detach();
+            let t1 = Instant::now();
+            let out = module.forward(&f, &init, &mut noise)?;
+            let tok = Tensor::cat(
+                &[out.slots.detach(), enc.forward(&out.attn_masks.detach())?],
+                2,
+            )?;
+            let t2 = Instant::now();
+            let visual = Tensor::cat(&[hist.clone(), tok.unsqueeze(1)?], 1)?;
+            let chunk = net.predict(&PolicyInput {
+                visual: Some(visual),
+                proprio: Tensor::zeros((1, pcfg.history, 4), DType::F32, device)?,
+                task: Tensor::zeros((1, 512), DType::F32, device)?,
+            })?;
+            chunk.to_vec3::<f32>()?;
+            let t3 = Instant::now();
+            Ok((
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                (t3 - t2).as_secs_f64(),
+            ))
+        };
+        one()?;
+        let mut sum = (0.0, 0.0, 0.0);
+        for _ in 0..args.iters {
+            let (a, b, c) = one()?;
+            sum = (sum.0 + a, sum.1 + b, sum.2 + c);
+        }
+        let n = args.iters as f64;
+        let (a, b, c) = (sum.0 / n * 1e3, sum.1 / n * 1e3, sum.2 / n * 1e3);
+        println!("| {name} | {a:.1} | {b:.1} | {c:.1} | {:.1} |", a + b + c);
+        eprintln!(
+            "{}",
+            serde_json::json!({"bench": "closed-loop", "model": name, "size": args.size, "backbone_ms": a,
+                "slots_ms": b, "policy_ms": c, "total_ms": a + b + c, "threads": candle_core::utils::get_num_threads()})
+        );
     }
     Ok(())
 }

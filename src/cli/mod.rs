@@ -14,6 +14,7 @@ mod nouns;
 mod pretrain;
 mod rollout;
 mod synth;
+mod train_policy;
 
 use clap::{Parser, Subcommand};
 
@@ -60,7 +61,9 @@ pub enum Command {
     Discover(discover::Args),
     /// Scripted-expert demonstrations (MetaWorld) into an episode dataset.
     Collect(collect::Args),
-    /// Play episodes of one task with a fixed policy (expert, zero, random); success rate.
+    /// Stage 2: train a policy on demonstrations from slots (or another visual model).
+    TrainPolicy(train_policy::Args),
+    /// Play episodes of one task with a fixed or trained policy; success rate.
     Rollout(rollout::Args),
     /// List the tasks of a simulator (LIBERO: of one suite) with their instructions.
     Tasks(rollout::TasksArgs),
@@ -86,8 +89,9 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Pretrain(a) => pretrain::run(a, &device),
         Command::Cache(a) => cache::run(a, &device),
         Command::Discover(a) => discover::run(a, &device),
+        Command::TrainPolicy(a) => train_policy::run(a, &device, cli.python_venv.as_deref()),
         Command::Collect(a) => collect::run(a, cli.python_venv.as_deref()),
-        Command::Rollout(a) => rollout::run(a, cli.python_venv.as_deref()),
+        Command::Rollout(a) => rollout::run(a, &device, cli.python_venv.as_deref()),
         Command::Tasks(a) => rollout::run_tasks(a, cli.python_venv.as_deref()),
         Command::Nouns(a) => nouns::run(a, cli.python_venv.as_deref()),
         Command::Doctor(a) => doctor::run(a, cli.python_venv.as_deref()),

@@ -24,25 +24,8 @@ use crate::envs::{
     libero, metaworld, python, Env, EpisodeSpec, Libero, LiberoConfig, MetaWorld, MetaWorldConfig,
     RenderConfig, Shift,
 };
+use crate::policy::rollout::load_policy;
 use crate::util::log::MetricsLog;
-use crate::util::rng::Rng;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Policy {
-    Expert,
-    Zero,
-    Random,
-}
-
-impl Policy {
-    fn name(self) -> &'static str {
-        match self {
-            Policy::Expert => "expert",
-            Policy::Zero => "zero",
-            Policy::Random => "random",
-        }
-    }
-}
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
@@ -58,8 +41,10 @@ pub struct Args {
     /// Rollouts (the paper evaluates 50 per task).
     #[arg(long, default_value_t = 50)]
     pub episodes: usize,
-    #[arg(long, value_enum)]
-    pub policy: Policy,
+    /// expert (MetaWorld's scripted policies), zero, random, or a policy folder written by
+    /// `storm train-policy`.
+    #[arg(long)]
+    pub policy: String,
     /// Episode k uses seed seed_base + k.
     #[arg(long, default_value_t = 0)]
     pub seed_base: u64,
@@ -185,11 +170,11 @@ fn build(args: &Args) -> Result<(Sim, RenderConfig, f32, usize)> {
     }
 }
 
-pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
+pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Result<()> {
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
     }
-    if args.policy == Policy::Expert && args.env != "metaworld" {
+    if args.policy == "expert" && args.env != "metaworld" {
         // LIBERO's demonstrations are human teleoperation; it ships no scripted policies.
         bail!("--policy expert exists for MetaWorld only (use zero or random)");
     }
@@ -198,6 +183,8 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     let task = sim.task();
     let instruction = sim.env().instruction().to_string();
     let action_dim = sim.env().action_dim();
+    let mut policy = load_policy(&args.policy, sim.name(), &task, action_dim, device)?;
+    let policy_name = policy.name();
     let mut log = match &args.log {
         Some(p) => {
             Some(MetricsLog::open(p, None).with_context(|| format!("opening {}", p.display()))?)
@@ -217,17 +204,12 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         };
         let mut obs = sim.env().reset(&spec)?;
         let params = sim.params();
-        let mut rng = Rng::stream(seed, "rollout-policy");
+        policy.reset(&instruction, seed)?;
         let mut buffer = args.out.as_ref().map(|_| EpisodeBuffer::new());
         let mut success_step = None;
         let mut steps = 0;
         loop {
-            let action = match (args.policy, &sim) {
-                (Policy::Expert, Sim::MetaWorld(e)) => e.expert_action()?,
-                (Policy::Expert, _) => unreachable!("checked above"),
-                (Policy::Zero, _) => vec![0.0; action_dim],
-                (Policy::Random, _) => rng.uniform_vec(action_dim, -1.0, 1.0),
-            };
+            let action = policy.act(&obs)?;
             let step = sim.env().step(&action)?;
             if let Some(b) = buffer.as_mut() {
                 b.push(&obs.frame, &action, step.reward, step.success_now)?;
@@ -274,14 +256,14 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
                     shift_params: params.clone(),
                     length: 0,
                     success_step: None,
-                    policy: args.policy.name().to_string(),
+                    policy: policy_name.clone(),
                 },
             )?;
         }
         if let Some(l) = log.as_mut() {
             l.write(&json!({
                 "episode": k, "seed": seed, "task": task, "env": sim.name(),
-                "policy": args.policy.name(), "shift": args.shift.to_string(),
+                "policy": policy_name, "shift": args.shift.to_string(),
                 "params": params, "success": success, "success_step": success_step, "steps": steps,
             }))?;
         }
@@ -296,7 +278,7 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     let rate = successes as f64 / args.episodes as f64;
     let summary = json!({
         "summary": true, "env": sim.name(), "task": task, "instruction": instruction,
-        "policy": args.policy.name(), "shift": args.shift.to_string(),
+        "policy": policy_name, "shift": args.shift.to_string(),
         "episodes": args.episodes, "successes": successes, "success_rate": rate,
         "seconds": t0.elapsed().as_secs_f64(),
     });
@@ -308,7 +290,7 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         args.shift,
         args.episodes,
         100.0 * rate,
-        args.policy.name()
+        policy_name
     );
     Ok(())
 }

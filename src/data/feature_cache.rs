@@ -4,7 +4,7 @@
 //! ```text
 //! ROOT/<key hash>/key.json               the full key (models, sizes, options) this folder is for
 //! ROOT/<key hash>/index.json             image id → shard file, rewritten atomically after each shard
-//! ROOT/<key hash>/shard-000000.safetensors   f16 tensors named `<image id>/<field>`
+//! ROOT/<key hash>/shard-<writer>-000000.safetensors   f16 tensors named `<image id>/<field>`
 //! ```
 //! A different key (another checkpoint, resolution or layer) is another folder, so a change of
 //! model never reads stale features. Shards are written atomically and only then entered in the
@@ -124,17 +124,24 @@ impl FeatureCache {
         if entries.is_empty() {
             return Ok(());
         }
-        let n = self.shards.len()
-            + self
-                .index
-                .values()
-                .filter(|f| !self.shards.contains_key(*f))
-                .count();
-        let mut file = format!("shard-{n:06}.safetensors");
-        let mut k = n;
+        // A name no other process can pick: runs sharing a cache (two visual models trained on
+        // the same demos at once) must never overwrite each other's shards.
+        let tag = fnv1a(
+            format!(
+                "{}-{:?}",
+                std::process::id(),
+                std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .unwrap_or_default()
+            )
+            .as_bytes(),
+            FNV_OFFSET,
+        ) as u32;
+        let mut k = self.shards.len();
+        let mut file = format!("shard-{tag:08x}-{k:06}.safetensors");
         while self.dir.join(&file).exists() {
             k += 1;
-            file = format!("shard-{k:06}.safetensors");
+            file = format!("shard-{tag:08x}-{k:06}.safetensors");
         }
         let mut tensors = HashMap::new();
         for (id, fields) in &entries {
@@ -156,6 +163,20 @@ impl FeatureCache {
             self.index.insert(id, file.clone());
         }
         let index_path = self.dir.join("index.json");
+        // Keep what other processes indexed meanwhile (their shards are immutable too); at worst
+        // a concurrent update is lost from the file and recomputed later, never misread.
+        if let Ok(t) = std::fs::read_to_string(&index_path) {
+            if let Ok(theirs) = serde_json::from_str::<BTreeMap<String, String>>(&t) {
+                for (id, f) in theirs {
+                    if !self.index.contains_key(&id) && self.dir.join(&f).is_file() {
+                        if !self.shards.contains_key(&f) {
+                            self.open_shard(&f)?;
+                        }
+                        self.index.insert(id, f);
+                    }
+                }
+            }
+        }
         let text = serde_json::to_vec(&self.index).expect("index serialises");
         atomic_write(&index_path, &text).map_err(|e| CacheError::Io {
             path: index_path,
@@ -268,6 +289,39 @@ mod tests {
             FeatureCache::open(&root, &serde_json::json!({"model": "b", "size": 16})).unwrap();
         assert!(other.is_empty());
         assert_ne!(other.dir(), c.dir());
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn two_writers_on_one_cache_never_clobber_each_other() {
+        let root = std::env::temp_dir().join(format!("storm-cache2-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let key = serde_json::json!({"model": "a"});
+        let entry =
+            |v: f32| HashMap::from([("x".to_string(), Tensor::full(v, 2, &Device::Cpu).unwrap())]);
+        // Two caches opened before either writes, as two runs starting together would.
+        let mut a = FeatureCache::open(&root, &key).unwrap();
+        let mut b = FeatureCache::open(&root, &key).unwrap();
+        for i in 0..3 {
+            a.insert(vec![(format!("a{i}"), entry(i as f32))]).unwrap();
+            b.insert(vec![(format!("b{i}"), entry(10.0 + i as f32))])
+                .unwrap();
+        }
+        let c = FeatureCache::open(&root, &key).unwrap();
+        for i in 0..3 {
+            let x = c
+                .get(&format!("a{i}"), "x", &Device::Cpu)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            assert_eq!(x, vec![i as f32; 2]);
+            let y = c
+                .get(&format!("b{i}"), "x", &Device::Cpu)
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            assert_eq!(y, vec![10.0 + i as f32; 2]);
+        }
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

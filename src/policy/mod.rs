@@ -8,6 +8,13 @@
 //! | file | owns |
 //! |---|---|
 //! | [`fixed`] | the scripted expert, zero and random policies |
+//! | [`net`] | [`net::PolicyConfig`] and the transformer-decoder policy ([`net::PolicyNet`]) |
+//! | [`visual`] | the visual models (storm, storm-frozen, slots-scratch, dinosaur, dinov2, state, none) |
+//! | [`mask_encoding`] | center / bbox / mask / none codes of each slot's mask |
+//! | [`head`], [`gmm`] | the action head: MSE or robomimic's GMM |
+//! | [`normalize`] | action and proprioception normalisation from demo statistics |
+//! | [`export`] | the exported policy folder ([`export::PolicyInfo`]) |
+//! | [`rollout`] | [`rollout::LearnedPolicy`]: history, action queue, temporal ensembling |
 
 pub mod export;
 pub mod fixed;
@@ -16,6 +23,7 @@ pub mod head;
 pub mod mask_encoding;
 pub mod net;
 pub mod normalize;
+pub mod rollout;
 pub mod visual;
 
 pub use crate::envs::Observation;

@@ -69,6 +69,12 @@ impl Default for RefineConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyTrainConfig {
+    /// The demonstration folder (`--demos`; recorded so `--resume` needs no arguments).
+    #[serde(default)]
+    pub demos: Option<PathBuf>,
+    /// The stage-1 run the slot module comes from (`--module`).
+    #[serde(default)]
+    pub module: Option<PathBuf>,
     /// Backbones. With `--module`, the module's own; a config that names others is refused.
     #[serde(default)]
     pub models: Option<ModelsConfig>,
@@ -110,8 +116,6 @@ pub struct PolicyTrainOptions {
     pub stop_at: Option<u64>,
     pub quiet: bool,
     pub rerun: Option<PathBuf>,
-    /// The stage-1 run (`storm pretrain --out`) whose module the slot-based models start from.
-    pub module: Option<PathBuf>,
     pub backbones: BackboneOverrides,
 }
 
@@ -431,9 +435,12 @@ impl Trainer {
                 _ => crate::slots::ConditioningKind::Nouns,
             };
             if info.slots.conditioning != want {
+                let name = |c: crate::slots::ConditioningKind| {
+                    serde_json::to_string(&c).unwrap_or_default()
+                };
                 return Err(err(format!(
-                    "visual = \"{vk}\" needs a module with slots.conditioning = {:?}, --module has {:?} (dinosaur: `storm pretrain --config configs/pretrain-dinosaur-cpu.toml`)",
-                    want, info.slots.conditioning
+                    "visual = \"{vk}\" needs a module with slots.conditioning = {}, --module has {} (a DINOSAUR module comes from `storm pretrain --config configs/pretrain-dinosaur-cpu.toml`)",
+                    name(want), name(info.slots.conditioning)
                 )));
             }
             (
@@ -537,6 +544,12 @@ impl Trainer {
 
     /// Visual tokens that never change during training, computed once for every frame.
     fn precompute_tokens(&self, demos: &Demos) -> Result<Option<Tensor>> {
+        let t = self.precompute_tokens_raw(demos)?;
+        // index_select (the batch gather) wants contiguous storage.
+        Ok(t.map(|t| t.contiguous()).transpose()?)
+    }
+
+    fn precompute_tokens_raw(&self, demos: &Demos) -> Result<Option<Tensor>> {
         Ok(match self.vk {
             VisualKind::Dinov2 => Some(pooled_patches(
                 demos.features.as_ref().expect("features"),
@@ -685,7 +698,31 @@ impl Trainer {
                 .index_select(&ids, 0)?;
             let init = self.slot_init(&batch.frame_instructions, step)?;
             let out = module.forward(&feats, &init, noise)?;
-            if self.vk.trains_module() {
+            if self.vk.trains_module() && self.vk.detached() {
+                // Refinement on each window's current frame: the history frames are the same
+                // robot frames one to three steps earlier, and a separate forward of B frames
+                // costs less than back-propagating through all B·T (a backward is ~2 forwards).
+                let cur: Vec<u32> = (0..b).map(|i| batch.frames[i * t + t - 1] as u32).collect();
+                let cur = Tensor::from_vec(cur, b, &self.device)?;
+                let f = demos
+                    .features
+                    .as_ref()
+                    .expect("features")
+                    .index_select(&cur, 0)?;
+                let clip = demos
+                    .dense_clip
+                    .as_ref()
+                    .expect("dense clip")
+                    .index_select(&cur, 0)?;
+                let instr: Vec<String> = (0..b)
+                    .map(|i| batch.frame_instructions[i * t + t - 1].clone())
+                    .collect();
+                let init = self.slot_init(&instr, step)?;
+                let o = module.forward(&f, &init, noise)?;
+                refine = Some(module.losses(&o, &f, &clip, &init, &self.loss_cfg)?);
+            } else if self.vk.trains_module() {
+                // slots-scratch: the policy's gradient reaches the module through every frame,
+                // and so does its own loss.
                 let clip = demos
                     .dense_clip
                     .as_ref()
@@ -879,7 +916,7 @@ pub fn resolve_models(
     device: &Device,
 ) -> Result<(FrozenModels, ModelsConfig, Option<LoadedModule>)> {
     let vk = cfg.policy.visual;
-    if let (Some(dir), true) = (&opts.module, vk.needs_pretrained()) {
+    if let (Some(dir), true) = (&cfg.module, vk.needs_pretrained()) {
         let (m, map, info) = load_module(dir, device)?;
         let models = FrozenModels::load_for(&info, &opts.backbones, device)?;
         if let Some(c) = &cfg.models {
@@ -896,7 +933,7 @@ pub fn resolve_models(
         let mc = info.models.relocated(&opts.backbones);
         return Ok((models, mc, Some((m, map, info))));
     }
-    if opts.module.is_some() && !vk.needs_pretrained() {
+    if cfg.module.is_some() && !vk.needs_pretrained() {
         return Err(err(format!(
             "visual = \"{vk}\" does not use a stage-1 module: drop --module"
         )));

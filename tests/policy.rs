@@ -1,0 +1,613 @@
+//! Stage 2: the GMM head against torch's goldens, gradient isolation between the imitation loss
+//! and the slot refinement, exact resume, and trained policies acting in the real MetaWorld
+//! through `storm rollout` (the `state` plumbing check must reach ≥ 90%).
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use candle_core::{DType, Device, Tensor};
+use storm::policy::gmm::Mixture;
+
+use common::{read_jsonl, storm, tmp_dir};
+
+fn tensor(v: &serde_json::Value, shape: &[usize]) -> Tensor {
+    fn flat(v: &serde_json::Value, out: &mut Vec<f64>) {
+        match v {
+            serde_json::Value::Array(a) => a.iter().for_each(|x| flat(x, out)),
+            x => out.push(x.as_f64().unwrap()),
+        }
+    }
+    let mut out = Vec::new();
+    flat(v, &mut out);
+    Tensor::from_vec(out, shape, &Device::Cpu).unwrap()
+}
+
+#[test]
+fn gmm_nll_and_low_noise_action_match_torch() {
+    let g: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(common::fixture("gmm/golden.json")).unwrap())
+            .unwrap();
+    for c in g["cases"].as_array().unwrap() {
+        let (b, m, a) = (
+            c["B"].as_u64().unwrap() as usize,
+            c["M"].as_u64().unwrap() as usize,
+            c["A"].as_u64().unwrap() as usize,
+        );
+        let mix = Mixture::new(
+            &tensor(&c["raw_means"], &[b, m, a]),
+            &tensor(&c["raw_scales"], &[b, m, a]),
+            &tensor(&c["logits"], &[b, m]),
+            c["min_std"].as_f64().unwrap(),
+        )
+        .unwrap();
+        let nll = mix
+            .log_prob(&tensor(&c["action"], &[b, a]))
+            .unwrap()
+            .neg()
+            .unwrap();
+        let want = tensor(&c["nll"], &[b]);
+        let d: f64 = (nll - &want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(d < 1e-9, "case B{b} M{m} A{a}: |Δ nll| = {d}");
+        let mode = mix.mode_mean().unwrap();
+        let want = tensor(&c["argmax_component_mean"], &[b, a]);
+        let d: f64 = (mode - want)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(d < 1e-12, "low-noise action: |Δ| = {d}");
+    }
+}
+
+#[test]
+fn gmm_nll_of_one_gaussian_by_hand() {
+    // One mode, one dimension: raw mean atanh(0.5) → μ = 0.5; raw scale s with softplus(s) = 1
+    // → σ = 1 + min_std. NLL(a = 1.5) = ½((a − μ)/σ)² + log σ + ½ log 2π.
+    let min_std = 1e-4;
+    let raw_scale = (1f64.exp() - 1.0).ln();
+    let mix = Mixture::new(
+        &Tensor::new(&[[[0.5f64.atanh()]]], &Device::Cpu).unwrap(),
+        &Tensor::new(&[[[raw_scale]]], &Device::Cpu).unwrap(),
+        &Tensor::new(&[[0.3f64]], &Device::Cpu).unwrap(),
+        min_std,
+    )
+    .unwrap();
+    let got: f64 = mix
+        .log_prob(&Tensor::new(&[[1.5f64]], &Device::Cpu).unwrap())
+        .unwrap()
+        .neg()
+        .unwrap()
+        .get(0)
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    let s = 1.0 + min_std;
+    let want = 0.5 * (1.0 / s).powi(2) + s.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln();
+    assert!((got - want).abs() < 1e-12, "{got} vs {want}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Shared real data: MetaWorld demonstrations collected once per test binary, and a stage-1
+// module on the fixture backbones.
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn cpu_config() -> PathBuf {
+    repo().join("configs/policy-cpu.toml")
+}
+
+fn run(args: &[&str]) -> String {
+    let (ok, out, err) = storm(args);
+    assert!(ok, "storm {}: {err}", args.join(" "));
+    out
+}
+
+/// 50 demonstrations of one task (the state policy's data), 96-pixel frames.
+fn demos_50() -> &'static Path {
+    static D: OnceLock<PathBuf> = OnceLock::new();
+    D.get_or_init(|| {
+        let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("policy-demos-50");
+        let _ = std::fs::remove_dir_all(&d);
+        run(&[
+            "collect",
+            "--tasks",
+            "drawer-open-v3",
+            "--episodes",
+            "50",
+            "--size",
+            "96",
+            "--out",
+            d.to_str().unwrap(),
+        ]);
+        d
+    })
+}
+
+/// A few demonstrations at the module's input size, for the slot-based models.
+fn demos_few() -> &'static Path {
+    static D: OnceLock<PathBuf> = OnceLock::new();
+    D.get_or_init(|| {
+        let d = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("policy-demos-few");
+        let _ = std::fs::remove_dir_all(&d);
+        run(&[
+            "collect",
+            "--tasks",
+            "drawer-open-v3",
+            "--episodes",
+            "3",
+            "--size",
+            "112",
+            "--out",
+            d.to_str().unwrap(),
+        ]);
+        d
+    })
+}
+
+/// A stage-1 module on the fixture backbones (a few steps on synthetic scenes).
+fn module() -> &'static Path {
+    static D: OnceLock<PathBuf> = OnceLock::new();
+    D.get_or_init(|| {
+        let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("policy-module");
+        let _ = std::fs::remove_dir_all(&root);
+        let synth = root.join("synth");
+        run(&[
+            "synth",
+            "--out",
+            synth.to_str().unwrap(),
+            "--images",
+            "48",
+            "--size",
+            "128",
+        ]);
+        let out = root.join("run");
+        std::env::set_current_dir(repo()).unwrap();
+        run(&[
+            "pretrain",
+            "--config",
+            repo().join("configs/pretrain-cpu.toml").to_str().unwrap(),
+            "--data",
+            synth.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--steps",
+            "20",
+            "--quiet",
+        ]);
+        out
+    })
+}
+
+#[test]
+fn the_imitation_loss_never_reaches_the_slot_module_and_refinement_never_reaches_the_policy() {
+    use storm::policy::visual::VisualKind;
+    use storm::train::policy::{
+        load_demos, resolve_models, PolicyTrainConfig, PolicyTrainOptions, Trainer,
+    };
+    std::env::set_current_dir(repo()).unwrap();
+    let mut cfg: PolicyTrainConfig = storm::util::config::load_toml(&cpu_config()).unwrap();
+    cfg.policy.visual = VisualKind::Storm;
+    cfg.module = Some(module().to_path_buf());
+    cfg.policy.mask_encoding = storm::policy::mask_encoding::MaskEncoding::Mask;
+    let dev = Device::Cpu;
+    let opts = PolicyTrainOptions::default();
+    let (models, mc, m) = resolve_models(&cfg, &opts, &dev).unwrap();
+    let cache = tmp_dir("policy-grad-cache");
+    let demos = load_demos(demos_few(), &cfg, &models, &cache, &dev, true).unwrap();
+    let nouns: BTreeMap<String, Vec<String>> = demos
+        .episodes
+        .iter()
+        .map(|e| {
+            (
+                e.1.clone(),
+                vec!["drawer".to_string(), "robot arm".to_string()],
+            )
+        })
+        .collect();
+    let t = Trainer::new(&cfg, &demos, &models, &mc, m, &nouns, &dev).unwrap();
+    let batch = t.batch(&demos, &[0, 5, 40, 80]).unwrap();
+    let mut noise = storm::util::rng::Rng::new(1);
+    let mut drop = storm::util::rng::Rng::new(2);
+    let (loss, refine) = t.losses(&demos, &batch, 0, &mut noise, &mut drop).unwrap();
+    let refine = refine.expect("storm refines its module");
+    let (g_policy, g_refine) = t.gradients(&loss, Some(&refine)).unwrap();
+    let g_refine = g_refine.expect("separate stores for a detached model");
+    let vars = |map: &candle_nn::VarMap| -> Vec<(String, candle_core::Var)> {
+        map.data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    };
+    let norm = |g: &Tensor| -> f64 {
+        g.to_dtype(DType::F64)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    };
+    let module_vars = vars(&t.module_map);
+    let policy_vars = vars(&t.policy_map);
+    assert!(module_vars.len() > 10 && policy_vars.len() > 10);
+    for (name, v) in &module_vars {
+        if let Some(g) = g_policy.get(v.as_tensor()) {
+            assert_eq!(
+                norm(g),
+                0.0,
+                "the policy loss reached module variable {name}"
+            );
+        }
+        assert!(
+            g_refine.get(v.as_tensor()).is_some(),
+            "module variable {name} gets no gradient from the refinement loss"
+        );
+    }
+    for (name, v) in &policy_vars {
+        assert!(
+            g_refine.get(v.as_tensor()).is_none_or(|g| norm(g) == 0.0),
+            "the refinement loss reached policy variable {name}"
+        );
+        let g = g_policy
+            .get(v.as_tensor())
+            .unwrap_or_else(|| panic!("policy variable {name} gets no gradient"));
+        assert!(norm(g) > 0.0, "policy variable {name} has a zero gradient");
+    }
+}
+
+fn train_policy(out: &Path, demos: &Path, extra: &[&str]) -> String {
+    std::env::set_current_dir(repo()).unwrap();
+    let cfg = cpu_config();
+    // One kernel thread: this model's matrices are small, and a second thread mostly waits on
+    // the first (measured: twice as fast on the 2-core CI machine).
+    let mut a = vec![
+        "--threads",
+        "1",
+        "train-policy",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--demos",
+        demos.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ];
+    a.extend_from_slice(extra);
+    run(&a)
+}
+
+#[test]
+fn resumed_training_continues_exactly() {
+    let root = tmp_dir("policy-resume");
+    let m = module().to_str().unwrap().to_string();
+    let (a, b) = (root.join("a"), root.join("b"));
+    let common = ["--module", &m, "--steps", "6"];
+    train_policy(&a, demos_few(), &common);
+    let mut first = common.to_vec();
+    first.extend(["--stop-at", "3"]);
+    train_policy(&b, demos_few(), &first);
+    // Resume from the step-3 checkpoint (checkpoint_every is 500: the stop writes one).
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--out",
+        b.to_str().unwrap(),
+        "--resume",
+        "--quiet",
+    ]);
+    assert!(ok, "{err}");
+    let la = read_jsonl(&a.join("metrics.jsonl"));
+    let lb = read_jsonl(&b.join("metrics.jsonl"));
+    assert_eq!(la.len(), 6);
+    assert_eq!(lb.len(), 6);
+    for (x, y) in la.iter().zip(&lb) {
+        for k in [
+            "policy_loss",
+            "refine_loss",
+            "grad_norm",
+            "refine_grad_norm",
+            "lr",
+        ] {
+            assert_eq!(x[k], y[k], "step {}: {k}", x["step"]);
+        }
+    }
+    let wa = candle_core::safetensors::load(a.join("policy.safetensors"), &Device::Cpu).unwrap();
+    let wb = candle_core::safetensors::load(b.join("policy.safetensors"), &Device::Cpu).unwrap();
+    for (k, t) in &wa {
+        common::assert_close(t, &wb[k], 0.0, k);
+    }
+    let ma = candle_core::safetensors::load(a.join("module.safetensors"), &Device::Cpu).unwrap();
+    let mb = candle_core::safetensors::load(b.join("module.safetensors"), &Device::Cpu).unwrap();
+    for (k, t) in &ma {
+        common::assert_close(t, &mb[k], 0.0, k);
+    }
+}
+
+#[test]
+fn bad_inputs_are_refused_with_the_file_and_field() {
+    let root = tmp_dir("policy-bad");
+    std::env::set_current_dir(repo()).unwrap();
+    let cfg = cpu_config();
+    let demos = demos_few();
+    // storm needs a module; none must not get one.
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--demos",
+        demos.to_str().unwrap(),
+        "--out",
+        root.join("x").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("--module"), "{err}");
+    let m = module().to_str().unwrap();
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--demos",
+        demos.to_str().unwrap(),
+        "--visual",
+        "none",
+        "--module",
+        m,
+        "--out",
+        root.join("y").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("drop --module"), "{err}");
+    // A missing camera names it and the dataset's cameras.
+    let c2 = root.join("cam.toml");
+    std::fs::write(
+        &c2,
+        std::fs::read_to_string(&cfg).unwrap().replace(
+            "n_action_steps = 10",
+            "n_action_steps = 10\ncamera = \"gripperPOV\"",
+        ),
+    )
+    .unwrap();
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--config",
+        c2.to_str().unwrap(),
+        "--demos",
+        demos.to_str().unwrap(),
+        "--visual",
+        "dinov2",
+        "--out",
+        root.join("z").to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("gripperPOV")
+            && err.contains("corner4")
+            && err.contains(".safetensors"),
+        "{err}"
+    );
+    // Episodes shorter than the history.
+    let c3 = root.join("hist.toml");
+    std::fs::write(
+        &c3,
+        std::fs::read_to_string(&cfg)
+            .unwrap()
+            .replace("history = 4", "history = 4000"),
+    )
+    .unwrap();
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--config",
+        c3.to_str().unwrap(),
+        "--demos",
+        demos.to_str().unwrap(),
+        "--visual",
+        "none",
+        "--out",
+        root.join("w").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("shorter than policy.history"), "{err}");
+    // Nothing was written for refused runs.
+    for d in ["x", "y", "z", "w"] {
+        assert!(!root.join(d).join("ckpt").exists(), "{d}");
+    }
+    // --resume where there is no run.
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--out",
+        root.join("empty").to_str().unwrap(),
+        "--resume",
+    ]);
+    assert!(!ok && err.contains("no run to resume"), "{err}");
+}
+
+fn rollout(policy: &Path, episodes: usize, seed_base: u64, size: &str) -> serde_json::Value {
+    let log = policy.join("rollout.jsonl");
+    let _ = std::fs::remove_file(&log);
+    run(&[
+        "rollout",
+        "--task",
+        "drawer-open-v3",
+        "--policy",
+        policy.to_str().unwrap(),
+        "--episodes",
+        &episodes.to_string(),
+        "--seed-base",
+        &seed_base.to_string(),
+        "--size",
+        size,
+        "--log",
+        log.to_str().unwrap(),
+    ]);
+    read_jsonl(&log).pop().unwrap()
+}
+
+#[test]
+fn a_state_policy_solves_drawer_open_on_unseen_seeds() {
+    let out = tmp_dir("policy-state");
+    train_policy(&out, demos_50(), &["--visual", "state", "--steps", "1500"]);
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("policy.json")).unwrap()).unwrap();
+    let seeds: Vec<u64> = info["demo_seeds"]["drawer-open-v3"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_u64().unwrap())
+        .collect();
+    assert_eq!(seeds.len(), 50);
+    // Demos use seeds 1000·k + attempt (< 50 000): 100 000 onwards are unseen.
+    assert!(seeds.iter().all(|&s| s < 100_000));
+    let s = rollout(&out, 30, 100_000, "96");
+    let n = s["successes"].as_u64().unwrap();
+    eprintln!("state policy: {n}/30 on drawer-open-v3");
+    assert!(
+        n >= 27,
+        "state policy: {n}/30 (< 90%) — the action pipeline is broken"
+    );
+}
+
+/// A stage-1 module from `config` (a few steps on synthetic scenes).
+fn pretrained(name: &str, config: &str) -> PathBuf {
+    let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("policy-{name}"));
+    let _ = std::fs::remove_dir_all(&root);
+    let synth = root.join("synth");
+    run(&[
+        "synth",
+        "--out",
+        synth.to_str().unwrap(),
+        "--images",
+        "48",
+        "--size",
+        "128",
+    ]);
+    let out = root.join("run");
+    std::env::set_current_dir(repo()).unwrap();
+    run(&[
+        "pretrain",
+        "--config",
+        repo().join(config).to_str().unwrap(),
+        "--data",
+        synth.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--steps",
+        "10",
+        "--quiet",
+    ]);
+    out
+}
+
+#[test]
+fn every_visual_model_trains_and_storm_and_blind_policies_play_through_rollout() {
+    let root = tmp_dir("policy-e2e");
+    let m = module().to_str().unwrap().to_string();
+    let dino = pretrained("dinosaur", "configs/pretrain-dinosaur-cpu.toml");
+    let d = dino.to_str().unwrap().to_string();
+    let runs: [(&str, Vec<&str>); 7] = [
+        ("storm", vec!["--module", &m]),
+        ("none", vec![]),
+        ("storm-frozen", vec!["--module", &m]),
+        ("dinosaur", vec!["--module", &d]),
+        ("slots-scratch", vec![]),
+        ("dinov2", vec![]),
+        ("state", vec![]),
+    ];
+    for (visual, extra) in &runs {
+        let out = root.join(visual);
+        let mut a = vec!["--visual", visual, "--steps", "10"];
+        a.extend(extra.iter().copied());
+        train_policy(&out, demos_few(), &a);
+        for f in ["policy.json", "policy.safetensors", "metrics.jsonl"] {
+            assert!(out.join(f).is_file(), "{visual}: {f}");
+        }
+        let slots = ["storm", "storm-frozen", "dinosaur", "slots-scratch"].contains(visual);
+        assert_eq!(out.join("module.safetensors").is_file(), slots, "{visual}");
+        let log = read_jsonl(&out.join("metrics.jsonl"));
+        assert_eq!(log.len(), 10, "{visual}");
+        let refines = ["storm", "dinosaur", "slots-scratch"].contains(visual);
+        assert_eq!(
+            log[0].get("refine_loss").is_some(),
+            refines,
+            "{visual}: {:?}",
+            log[0]
+        );
+        // storm-frozen's module is the stage-1 one, unchanged.
+        if *visual == "storm-frozen" {
+            let a = candle_core::safetensors::load(out.join("module.safetensors"), &Device::Cpu)
+                .unwrap();
+            let b =
+                candle_core::safetensors::load(module().join("module.safetensors"), &Device::Cpu)
+                    .unwrap();
+            for (k, t) in &a {
+                common::assert_close(t, &b[k], 0.0, k);
+            }
+        }
+    }
+    // dinosaur refuses a STORM (noun-conditioned) module, and the reverse.
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--config",
+        cpu_config().to_str().unwrap(),
+        "--demos",
+        demos_few().to_str().unwrap(),
+        "--visual",
+        "dinosaur",
+        "--module",
+        &m,
+        "--out",
+        root.join("bad").to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && err.contains("shared-gaussian") || err.contains("SharedGaussian"),
+        "{err}"
+    );
+    for visual in ["storm", "none"] {
+        let s = rollout(&root.join(visual), 2, 100_000, "112");
+        assert_eq!(s["episodes"], 2);
+        assert_eq!(s["policy"], visual);
+    }
+}
+
+#[test]
+fn every_config_in_configs_loads_and_validates() {
+    use storm::train::policy::PolicyTrainConfig;
+    use storm::train::pretrain::PretrainConfig;
+    let mut n = 0;
+    for e in std::fs::read_dir(repo().join("configs")).unwrap() {
+        let p = e.unwrap().path();
+        let name = p.file_name().unwrap().to_string_lossy().to_string();
+        if name.starts_with("pretrain-") {
+            let c: PretrainConfig =
+                storm::util::config::load_toml(&p).unwrap_or_else(|e| panic!("{name}: {e}"));
+            c.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+            n += 1;
+        } else if name.starts_with("policy-") {
+            let c: PolicyTrainConfig =
+                storm::util::config::load_toml(&p).unwrap_or_else(|e| panic!("{name}: {e}"));
+            c.validate().unwrap_or_else(|e| panic!("{name}: {e}"));
+            n += 1;
+        }
+    }
+    assert!(n >= 6, "{n} configs");
+    let c: PretrainConfig =
+        storm::util::config::load_toml(&repo().join("configs/pretrain-vgcoco.toml")).unwrap();
+    assert_eq!(
+        c.optim.adamw.weight_decay, 0.0,
+        "CTRL-O trains stage 1 without weight decay"
+    );
+}
