@@ -48,6 +48,8 @@ pins=(
   "PyOpenGL==3.1.10"
   "spacy==3.8.7"
   "click>=8.1,<9"
+  # `storm eval --record N` (storm_envs.video), as in setup-python.sh.
+  "imageio-ffmpeg==0.8.1"
 )
 libero_pin="libero==0.1.1"
 asset_pins=()

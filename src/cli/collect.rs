@@ -17,6 +17,8 @@ use crate::data::episodes::{DatasetInfo, EpisodeBuffer, EpisodeMeta, EpisodeWrit
 use crate::envs::metaworld::{self, FPS, PROPRIO_DIM};
 use crate::envs::render::RenderPreset;
 use crate::envs::{python, Env, EpisodeSpec, MetaWorld, MetaWorldConfig, RenderConfig, Shift};
+use crate::eval::rollout::{play_episode, EpisodeOptions};
+use crate::policy::fixed::Expert;
 
 /// MetaWorld's observation and action sizes (checked against each env at creation).
 const STATE_DIM: usize = 39;
@@ -230,6 +232,14 @@ fn demo(
     env: &mut MetaWorld,
     slot: usize,
 ) -> Result<Option<(EpisodeBuffer, EpisodeMeta)>> {
+    let task = env.config().task.clone();
+    let mut expert = Expert::new("metaworld", &task)?;
+    // A demonstration ends at the expert's first success, as MetaWorld's own scripts stop.
+    let opts = EpisodeOptions {
+        stop_at_success: true,
+        keep_frames: true,
+        video_camera: None,
+    };
     let mut failed_seeds = Vec::new();
     for attempt in 0..args.max_attempts {
         let seed = args.seed_base + SEED_STRIDE * slot as u64 + attempt;
@@ -237,38 +247,28 @@ fn demo(
             seed,
             shift: args.shift,
         };
-        let mut obs = env.reset(&spec)?;
-        if obs.frame.state.len() != STATE_DIM {
+        let out = play_episode(env, &mut expert, &spec, &opts, |_| {})?;
+        if out.last.state.len() != STATE_DIM {
             bail!(
-                "{}: observation has {} values, expected {STATE_DIM}",
-                env.config().task,
-                obs.frame.state.len()
+                "{task}: observation has {} values, expected {STATE_DIM}",
+                out.last.state.len()
             );
         }
-        let mut buffer = EpisodeBuffer::new();
-        loop {
-            let action = env.expert_action()?;
-            let step = env.step(&action)?;
-            buffer.push(&obs.frame, &action, step.reward, step.success_now)?;
-            obs = step.observation;
-            if step.success_now {
-                let meta = EpisodeMeta {
-                    task: env.config().task.clone(),
-                    instruction: env.instruction().to_string(),
-                    slot,
-                    seed,
-                    failed_seeds,
-                    shift: args.shift.to_string(),
-                    shift_params: env.shift_params().clone(),
-                    length: 0,
-                    success_step: None,
-                    policy: env.policy_name().to_string(),
-                };
-                return Ok(Some((buffer, meta)));
-            }
-            if step.done {
-                break;
-            }
+        if out.success {
+            let meta = EpisodeMeta {
+                task: task.clone(),
+                instruction: env.instruction().to_string(),
+                slot,
+                seed,
+                failed_seeds,
+                shift: args.shift.to_string(),
+                shift_params: out.params,
+                length: 0,
+                success_step: None,
+                policy: env.policy_name().to_string(),
+            };
+            let buffer = out.buffer.expect("keep_frames was set");
+            return Ok(Some((buffer, meta)));
         }
         failed_seeds.push(seed);
     }

@@ -8,10 +8,12 @@ mod data;
 mod discover;
 mod doctor;
 mod embed_text;
+mod eval;
 mod eval_masks;
 mod features;
 mod nouns;
 mod pretrain;
+mod report;
 mod rollout;
 mod synth;
 
@@ -62,6 +64,11 @@ pub enum Command {
     Collect(collect::Args),
     /// Play episodes of one task with a fixed policy (expert, zero, random); success rate.
     Rollout(rollout::Args),
+    /// Success rates of a policy in and out of distribution (per-episode records, resumable,
+    /// worker processes, shards); results.json / results.md.
+    Eval(eval::Args),
+    /// Merge evaluation folders into the paper's table layouts, with deltas against a baseline.
+    Report(report::Args),
     /// List the tasks of a simulator (LIBERO: of one suite) with their instructions.
     Tasks(rollout::TasksArgs),
     /// Nouns of an instruction (spaCy) plus "robot arm", one per line.
@@ -88,6 +95,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Discover(a) => discover::run(a, &device),
         Command::Collect(a) => collect::run(a, cli.python_venv.as_deref()),
         Command::Rollout(a) => rollout::run(a, cli.python_venv.as_deref()),
+        Command::Eval(a) => eval::run(a, cli.python_venv.as_deref()),
+        Command::Report(a) => report::run(a),
         Command::Tasks(a) => rollout::run_tasks(a, cli.python_venv.as_deref()),
         Command::Nouns(a) => nouns::run(a, cli.python_venv.as_deref()),
         Command::Doctor(a) => doctor::run(a, cli.python_venv.as_deref()),

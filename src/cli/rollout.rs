@@ -18,31 +18,11 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use serde_json::json;
 
-use crate::data::episodes::{DatasetInfo, EpisodeBuffer, EpisodeMeta, EpisodeWriter};
-use crate::envs::render::RenderPreset;
-use crate::envs::{
-    libero, metaworld, python, Env, EpisodeSpec, Libero, LiberoConfig, MetaWorld, MetaWorldConfig,
-    RenderConfig, Shift,
-};
+use crate::data::episodes::{DatasetInfo, EpisodeMeta, EpisodeWriter};
+use crate::envs::{libero, metaworld, python, EpisodeSpec, Shift};
+use crate::eval::rollout::{play_episode, policy_for, EpisodeOptions};
+use crate::eval::sim::SimSettings;
 use crate::util::log::MetricsLog;
-use crate::util::rng::Rng;
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Policy {
-    Expert,
-    Zero,
-    Random,
-}
-
-impl Policy {
-    fn name(self) -> &'static str {
-        match self {
-            Policy::Expert => "expert",
-            Policy::Zero => "zero",
-            Policy::Random => "random",
-        }
-    }
-}
 
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
@@ -58,8 +38,9 @@ pub struct Args {
     /// Rollouts (the paper evaluates 50 per task).
     #[arg(long, default_value_t = 50)]
     pub episodes: usize,
-    #[arg(long, value_enum)]
-    pub policy: Policy,
+    /// expert (MetaWorld's scripted policies), zero or random.
+    #[arg(long)]
+    pub policy: String,
     /// Episode k uses seed seed_base + k.
     #[arg(long, default_value_t = 0)]
     pub seed_base: u64,
@@ -100,104 +81,32 @@ pub struct TasksArgs {
     pub suite: Option<String>,
 }
 
-enum Sim {
-    MetaWorld(MetaWorld),
-    Libero(Libero),
-}
-
-impl Sim {
-    fn env(&mut self) -> &mut dyn Env {
-        match self {
-            Sim::MetaWorld(e) => e,
-            Sim::Libero(e) => e,
-        }
-    }
-    fn name(&self) -> &'static str {
-        match self {
-            Sim::MetaWorld(_) => "metaworld",
-            Sim::Libero(_) => "libero",
-        }
-    }
-    fn task(&self) -> String {
-        match self {
-            Sim::MetaWorld(e) => e.config().task.clone(),
-            Sim::Libero(e) => e.task_name().to_string(),
-        }
-    }
-    fn params(&self) -> serde_json::Value {
-        match self {
-            Sim::MetaWorld(e) => e.shift_params().clone(),
-            Sim::Libero(e) => e.episode_params().clone(),
-        }
-    }
-}
-
-fn build(args: &Args) -> Result<(Sim, RenderConfig, f32, usize)> {
-    let preset: Option<RenderPreset> = args.render.as_deref().map(str::parse).transpose()?;
-    match args.env.as_str() {
-        "metaworld" => {
-            if args.suite.is_some() {
-                bail!("--suite is for LIBERO; MetaWorld tasks are named directly");
-            }
-            metaworld::instruction(&args.task)?;
-            let cameras = args
-                .cameras
-                .clone()
-                .unwrap_or_else(|| vec!["corner4".into()]);
-            let size = args.size.unwrap_or(224);
-            let render =
-                RenderConfig::new(cameras, size, size, preset.unwrap_or(RenderPreset::Fast));
-            let mut cfg = MetaWorldConfig::new(&args.task, render.clone());
-            if let Some(h) = args.horizon {
-                cfg.horizon = h;
-            }
-            let env = MetaWorld::new(&cfg)?;
-            Ok((
-                Sim::MetaWorld(env),
-                render,
-                metaworld::FPS,
-                metaworld::PROPRIO_DIM,
-            ))
-        }
-        "libero" => {
-            let Some(suite) = &args.suite else {
-                bail!("--env libero needs --suite ({})", libero::SUITES.join(", "));
-            };
-            if preset.is_some_and(|p| p != RenderPreset::Default) {
-                bail!("LIBERO renders with robosuite's own renderer: --render default only");
-            }
-            let mut cfg = LiberoConfig::new(suite, &args.task, args.size.unwrap_or(128));
-            if let Some(c) = &args.cameras {
-                cfg.render.cameras = c.clone();
-            }
-            if let Some(h) = args.horizon {
-                cfg.horizon = h;
-            }
-            let env = Libero::new(&cfg)?;
-            Ok((
-                Sim::Libero(env),
-                cfg.render,
-                libero::FPS,
-                libero::PROPRIO_DIM,
-            ))
-        }
-        other => bail!("unknown --env `{other}`: expected metaworld or libero"),
-    }
-}
-
 pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
     }
-    if args.policy == Policy::Expert && args.env != "metaworld" {
+    let settings = SimSettings::resolve(
+        &args.env,
+        args.suite.as_deref(),
+        args.cameras.as_deref(),
+        args.size,
+        args.render.as_deref(),
+        args.horizon,
+    )?;
+    if args.env == "metaworld" {
+        metaworld::instruction(&args.task)?;
+    }
+    if args.policy == "expert" && args.env != "metaworld" {
         // LIBERO's demonstrations are human teleoperation; it ships no scripted policies.
         bail!("--policy expert exists for MetaWorld only (use zero or random)");
     }
     python::start(venv)?;
-    let (mut sim, render, fps, proprio_dim) = build(&args)?;
-    let task = sim.task();
+    let mut sim = settings.build(&args.task)?;
+    let mut policy = policy_for(&args.policy, &mut sim)?;
+    let task = sim.task().to_string();
     let instruction = sim.env().instruction().to_string();
     let action_dim = sim.env().action_dim();
+    let render = &settings.render;
     let mut log = match &args.log {
         Some(p) => {
             Some(MetricsLog::open(p, None).with_context(|| format!("opening {}", p.display()))?)
@@ -209,61 +118,40 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     bar.set_message(task.clone());
     let t0 = Instant::now();
     let mut successes = 0usize;
+    let opts = EpisodeOptions {
+        stop_at_success: args.stop_at_success,
+        keep_frames: args.out.is_some(),
+        video_camera: None,
+    };
     for k in 0..args.episodes {
         let seed = args.seed_base + k as u64;
         let spec = EpisodeSpec {
             seed,
             shift: args.shift,
         };
-        let mut obs = sim.env().reset(&spec)?;
-        let params = sim.params();
-        let mut rng = Rng::stream(seed, "rollout-policy");
-        let mut buffer = args.out.as_ref().map(|_| EpisodeBuffer::new());
-        let mut success_step = None;
-        let mut steps = 0;
-        loop {
-            let action = match (args.policy, &sim) {
-                (Policy::Expert, Sim::MetaWorld(e)) => e.expert_action()?,
-                (Policy::Expert, _) => unreachable!("checked above"),
-                (Policy::Zero, _) => vec![0.0; action_dim],
-                (Policy::Random, _) => rng.uniform_vec(action_dim, -1.0, 1.0),
-            };
-            let step = sim.env().step(&action)?;
-            if let Some(b) = buffer.as_mut() {
-                b.push(&obs.frame, &action, step.reward, step.success_now)?;
-            }
-            steps += 1;
-            if step.success && success_step.is_none() {
-                success_step = Some(steps - 1);
-            }
-            obs = step.observation;
-            if step.done || (args.stop_at_success && step.success) {
-                break;
-            }
-        }
-        let success = success_step.is_some();
-        successes += success as usize;
-        if let (Some(out), Some(buffer)) = (&args.out, buffer) {
+        let out = play_episode(sim.env(), policy.as_mut(), &spec, &opts, |_| {})?;
+        successes += out.success as usize;
+        if let (Some(dest), Some(buffer)) = (&args.out, &out.buffer) {
             let w = match &mut writer {
                 Some(w) => w,
                 None => writer.insert(EpisodeWriter::create_or_open(
-                    out,
+                    dest,
                     DatasetInfo::new(
-                        sim.name(),
-                        fps,
-                        serde_json::to_value(&render)?,
+                        &settings.env,
+                        settings.fps(),
+                        serde_json::to_value(render)?,
                         &args.shift.to_string(),
                         &render.cameras,
                         (render.height, render.width),
-                        proprio_dim,
-                        obs.frame.state.len(),
+                        settings.proprio_dim(),
+                        out.last.state.len(),
                         0, // physics state size differs per task; see each file
                         action_dim,
                     ),
                 )?),
             };
             w.write(
-                &buffer,
+                buffer,
                 EpisodeMeta {
                     task: task.clone(),
                     instruction: instruction.clone(),
@@ -271,18 +159,19 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
                     seed,
                     failed_seeds: vec![],
                     shift: args.shift.to_string(),
-                    shift_params: params.clone(),
+                    shift_params: out.params.clone(),
                     length: 0,
                     success_step: None,
-                    policy: args.policy.name().to_string(),
+                    policy: policy.name(),
                 },
             )?;
         }
         if let Some(l) = log.as_mut() {
             l.write(&json!({
-                "episode": k, "seed": seed, "task": task, "env": sim.name(),
-                "policy": args.policy.name(), "shift": args.shift.to_string(),
-                "params": params, "success": success, "success_step": success_step, "steps": steps,
+                "episode": k, "seed": seed, "task": task, "env": settings.env,
+                "policy": policy.name(), "shift": args.shift.to_string(),
+                "params": out.params, "success": out.success, "success_step": out.success_step,
+                "steps": out.steps,
             }))?;
         }
         bar.inc(1);
@@ -295,8 +184,8 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     }
     let rate = successes as f64 / args.episodes as f64;
     let summary = json!({
-        "summary": true, "env": sim.name(), "task": task, "instruction": instruction,
-        "policy": args.policy.name(), "shift": args.shift.to_string(),
+        "summary": true, "env": settings.env, "task": task, "instruction": instruction,
+        "policy": policy.name(), "shift": args.shift.to_string(),
         "episodes": args.episodes, "successes": successes, "success_rate": rate,
         "seconds": t0.elapsed().as_secs_f64(),
     });
@@ -308,7 +197,7 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         args.shift,
         args.episodes,
         100.0 * rate,
-        args.policy.name()
+        policy.name()
     );
     Ok(())
 }

@@ -43,6 +43,9 @@ macro_rules! env_over_py_env {
             fn action_dim(&self) -> usize {
                 self.env.action_dim()
             }
+            fn episode_params(&self) -> &serde_json::Value {
+                self.env.shift_params()
+            }
             fn close(&mut self) {
                 self.env.close();
             }

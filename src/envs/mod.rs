@@ -15,6 +15,7 @@
 //! | [`libero`] | the LIBERO [`Env`] (5 suites, official init states, both cameras, `check_success`) |
 //! | [`nouns`] | spaCy nouns of an instruction + "robot arm" |
 //! | [`hdf5`] | LIBERO / robomimic HDF5 demonstrations → our episode format |
+//! | [`video`] | MP4 files of episode frames, through the venv's `imageio-ffmpeg` |
 
 pub mod bridge;
 pub mod hdf5;
@@ -24,6 +25,7 @@ pub mod nouns;
 pub mod python;
 pub mod render;
 pub mod shifts;
+pub mod video;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -70,6 +72,9 @@ pub trait Env {
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
     fn instruction(&self) -> &str;
     fn action_dim(&self) -> usize;
+    /// What the last reset drew (the shift's parameters, LIBERO's init state; JSON, `{}` when
+    /// nothing was drawn), for the episode's record.
+    fn episode_params(&self) -> &serde_json::Value;
     /// Free the simulator and its GL context now, rather than at interpreter shutdown.
     fn close(&mut self);
 }

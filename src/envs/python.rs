@@ -62,6 +62,10 @@ const MODULES: &[(&str, &str)] = &[
         "storm_envs.hdf5_io",
         include_str!("../../python/storm_envs/hdf5_io.py"),
     ),
+    (
+        "storm_envs.video",
+        include_str!("../../python/storm_envs/video.py"),
+    ),
 ];
 
 /// Where the interpreter found its packages.

@@ -1,4 +1,19 @@
-//! Level 4: evaluation. For now the object-discovery metrics of the paper's §IV-A (Table I):
+//! Level 4: evaluation. Two halves:
+//!
+//! **Manipulation (paper §IV-B, Tables II–IV):** success rates of a [`crate::policy::Policy`]
+//! over seeded episodes, in distribution and under visual shifts (`storm eval`, `storm report`).
+//!
+//! - [`rollout`]: the episode loop (latched success), used by collect, rollout and eval.
+//! - [`sim`]: simulator settings with each simulator's defaults; building one task's env.
+//! - [`suite`]: named task/shift sets (`configs/suites/*.toml`, compiled in).
+//! - [`plan`]: the (task, shift, episode) grid, its seeds, shards, demo-seed overlap.
+//! - [`records`]: the evaluation's identity (`eval.json`) and its per-episode JSON lines.
+//! - [`workers`]: episodes in child processes; crashes recorded and retried.
+//! - [`stats`]: Wilson 95% intervals.
+//! - [`results`]: per-(task, shift) rates, ID / OOD means, `results.json` / `.md`, the merged
+//!   tables of `storm report`.
+//!
+//! **Object discovery (paper §IV-A, Table I):**
 //! FG-ARI, mBO^i, mBO^c, plus CorLoc and CTRL-O's binding hits, computed exactly as the
 //! object-centric-learning-framework (OCLF, DINOSAUR's code base) computes them
 //! (`ocl/metrics/masks.py`, `ocl/metrics/utils.py`; facts in `ocl-spec.md` §E and §D.6).
@@ -19,7 +34,15 @@ pub mod discovery;
 pub mod io;
 pub mod masks;
 pub mod metrics;
+pub mod plan;
+pub mod records;
 pub mod report;
+pub mod results;
+pub mod rollout;
+pub mod sim;
+pub mod stats;
+pub mod suite;
+pub mod workers;
 
 use std::path::PathBuf;
 
@@ -100,4 +123,36 @@ pub enum MetricError {
     },
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+}
+
+/// Everything that can go wrong in an evaluation before or between episodes; each variant names
+/// the file or flag at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error(transparent)]
+    Env(#[from] crate::envs::EnvError),
+    #[error(transparent)]
+    Policy(#[from] crate::policy::PolicyError),
+    #[error(transparent)]
+    Episode(#[from] crate::data::episodes::EpisodeError),
+    #[error("{0}")]
+    Usage(String),
+    #[error("{path}: {message}")]
+    File { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("{0}")]
+    Worker(String),
+}
+
+impl EvalError {
+    pub(crate) fn io(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> Self + '_ {
+        move |source| EvalError::Io {
+            path: path.to_path_buf(),
+            source,
+        }
+    }
 }

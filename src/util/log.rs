@@ -46,6 +46,22 @@ impl MetricsLog {
         })
     }
 
+    /// Open for appending, keeping every line already there: a record of finished work that a
+    /// resumed run extends.
+    pub fn append(path: &Path) -> std::io::Result<Self> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            file,
+        })
+    }
+
     pub fn path(&self) -> &Path {
         &self.path
     }

@@ -1,0 +1,344 @@
+//! An evaluation folder on disk:
+//!
+//! - `eval.json`: the [`Manifest`], what this evaluation is (policy, simulator settings, tasks,
+//!   shifts, episodes, seeds, shard). A folder holds one evaluation: a run whose manifest differs
+//!   is refused before any rollout, so records of two evaluations never mix.
+//! - `episodes.jsonl`: one [`EpisodeRecord`] per finished attempt, appended as it finishes
+//!   (`MetricsLog`), so an interrupted evaluation loses at most the episodes in flight. A resumed
+//!   run skips every episode that succeeded or failed normally, and every episode whose attempts
+//!   are used up; a line torn by a kill is dropped on open.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+use super::plan::{GridItem, Shard};
+use super::sim::SimSettings;
+use super::EvalError;
+use crate::envs::Shift;
+use crate::util::log::MetricsLog;
+
+pub const MANIFEST: &str = "eval.json";
+pub const RECORDS: &str = "episodes.jsonl";
+/// Bumped when the manifest or record layout changes.
+pub const FORMAT: u32 = 1;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    pub format: u32,
+    /// The row name in result tables (the policy's name unless `--name` gave one).
+    pub name: String,
+    /// A fixed policy's name, or a policy folder's canonical path.
+    pub policy: String,
+    pub sim: SimSettings,
+    /// The suite's name, or `tasks` when the tasks were listed on the command line.
+    pub suite: String,
+    pub tasks: Vec<String>,
+    pub shifts: Vec<Shift>,
+    pub episodes: usize,
+    /// Episode k uses seed `seed_base + k`.
+    pub seed_base: u64,
+    pub stop_at_success: bool,
+    /// Attempts per episode before it is counted as lost (crashes and exceptions retry).
+    pub max_attempts: u32,
+    pub shard: Shard,
+    /// Videos for the first `record` episodes per (task, shift); not part of the identity.
+    pub record: usize,
+}
+
+impl Manifest {
+    /// The fields that make two runs the same evaluation (all but `record`).
+    fn identity(&self) -> serde_json::Map<String, Value> {
+        let Value::Object(mut m) = serde_json::to_value(self).expect("manifest serialises") else {
+            unreachable!("a struct serialises to an object")
+        };
+        m.remove("record");
+        m
+    }
+
+    /// Top-level fields in which `self` and `other` differ, `record` aside.
+    pub fn differences(&self, other: &Manifest) -> Vec<String> {
+        let (a, b) = (self.identity(), other.identity());
+        let mut keys: Vec<String> = a
+            .keys()
+            .chain(b.keys())
+            .filter(|k| a.get(*k) != b.get(*k))
+            .cloned()
+            .collect();
+        keys.sort();
+        keys.dedup();
+        keys
+    }
+
+    /// The same evaluation up to the shard: what `storm report` merges.
+    pub fn same_evaluation(&self, other: &Manifest) -> bool {
+        self.differences(other).iter().all(|k| k == "shard")
+    }
+
+    pub fn read(dir: &Path) -> Result<Self, EvalError> {
+        let path = dir.join(MANIFEST);
+        let text = std::fs::read_to_string(&path).map_err(EvalError::io(&path))?;
+        serde_json::from_str(&text).map_err(|e| EvalError::File {
+            path,
+            message: format!("not an evaluation manifest: {e}"),
+        })
+    }
+
+    /// Claim `dir` for this evaluation: create it with `eval.json`, or accept it when it holds
+    /// the same evaluation (a resume). A folder holding anything else is refused.
+    pub fn claim(&self, dir: &Path) -> Result<(), EvalError> {
+        let path = dir.join(MANIFEST);
+        if path.is_file() {
+            let old = Self::read(dir)?;
+            let diff = self.differences(&old);
+            if !diff.is_empty() {
+                let show: Vec<String> = diff
+                    .iter()
+                    .map(|k| {
+                        let (a, b) = (old.identity(), self.identity());
+                        format!("{k}: {} there, {} now", short(&a[k]), short(&b[k]))
+                    })
+                    .collect();
+                return Err(EvalError::File {
+                    path,
+                    message: format!(
+                        "this folder holds the records of another evaluation ({}); use another \
+                         --out (finished results are never overwritten)",
+                        show.join("; ")
+                    ),
+                });
+            }
+            if old.record != self.record {
+                // Only the video count changed: keep the new one for the rest of the run.
+                self.write(dir)?;
+            }
+            return Ok(());
+        }
+        if dir.exists() {
+            let mut entries = std::fs::read_dir(dir).map_err(EvalError::io(dir))?;
+            if entries.next().is_some() {
+                return Err(EvalError::File {
+                    path: dir.to_path_buf(),
+                    message: format!(
+                        "not empty and has no {MANIFEST}: not an evaluation folder; use another --out"
+                    ),
+                });
+            }
+        }
+        self.write(dir)
+    }
+
+    fn write(&self, dir: &Path) -> Result<(), EvalError> {
+        let path = dir.join(MANIFEST);
+        let text = serde_json::to_string_pretty(self).expect("manifest serialises");
+        crate::util::fs::atomic_write(&path, text.as_bytes()).map_err(EvalError::io(&path))
+    }
+}
+
+fn short(v: &Value) -> String {
+    let s = v.to_string();
+    if s.len() > 80 {
+        format!("{}…", &s[..s.char_indices().nth(80).map_or(s.len(), |(i, _)| i)])
+    } else {
+        s
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Status {
+    /// The episode ran to its end (success or not): it counts.
+    Ok,
+    /// The simulator or the policy raised (a Python exception, a MuJoCo error): retried.
+    Error,
+    /// The worker process died during the episode: retried.
+    Crashed,
+}
+
+/// One attempt at one episode, as `episodes.jsonl` holds it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeRecord {
+    pub task: String,
+    pub shift: Shift,
+    pub episode: usize,
+    pub seed: u64,
+    /// 0 for the first attempt.
+    pub attempt: u32,
+    pub status: Status,
+    /// Latched success within the horizon; always false unless `status` is `ok`.
+    pub success: bool,
+    pub success_step: Option<usize>,
+    pub steps: usize,
+    /// What the reset drew (shift parameters, LIBERO's init state).
+    pub params: Value,
+    pub wall_s: f64,
+    /// Why the episode did not succeed: the horizon, the exception, the worker's exit.
+    pub failure: Option<String>,
+    /// The MP4 of this episode, relative to the evaluation folder.
+    pub video: Option<String>,
+    pub worker: usize,
+}
+
+impl EpisodeRecord {
+    pub fn key(&self) -> (String, Shift, usize) {
+        (self.task.clone(), self.shift, self.episode)
+    }
+
+    /// A record for an attempt that did not run to its end.
+    pub fn failed(item: &GridItem, attempt: u32, status: Status, why: String, worker: usize) -> Self {
+        Self {
+            task: item.task.clone(),
+            shift: item.shift,
+            episode: item.episode,
+            seed: item.seed,
+            attempt,
+            status,
+            success: false,
+            success_step: None,
+            steps: 0,
+            params: Value::Object(Default::default()),
+            wall_s: 0.0,
+            failure: Some(why),
+            video: None,
+            worker,
+        }
+    }
+}
+
+/// Where an item of the grid stands, given the records so far.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ItemState {
+    /// It has an `ok` record.
+    Done,
+    /// Every attempt crashed or raised.
+    Lost,
+    /// To play, as attempt `next_attempt`.
+    Todo { next_attempt: u32 },
+}
+
+/// The state of each of `items` (same order).
+pub fn item_states(items: &[GridItem], records: &[EpisodeRecord], max_attempts: u32) -> Vec<ItemState> {
+    let mut by_key: HashMap<(String, Shift, usize), (bool, u32)> = HashMap::new();
+    for r in records {
+        let e = by_key.entry(r.key()).or_insert((false, 0));
+        e.0 |= r.status == Status::Ok;
+        e.1 += (r.status != Status::Ok) as u32;
+    }
+    items
+        .iter()
+        .map(|it| match by_key.get(&it.key()) {
+            Some((true, _)) => ItemState::Done,
+            Some((false, failed)) if *failed >= max_attempts => ItemState::Lost,
+            Some((false, failed)) => ItemState::Todo {
+                next_attempt: *failed,
+            },
+            None => ItemState::Todo { next_attempt: 0 },
+        })
+        .collect()
+}
+
+/// Read `dir/episodes.jsonl` (empty when absent). A last line without its newline, torn by a
+/// killed writer, is not a record and is left out; any other unreadable line is an error.
+pub fn read_records(dir: &Path) -> Result<(Vec<EpisodeRecord>, bool), EvalError> {
+    let path = dir.join(RECORDS);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok((Vec::new(), false)),
+        Err(e) => return Err(EvalError::io(&path)(e)),
+    };
+    let torn = !text.is_empty() && !text.ends_with('\n');
+    let complete = match text.rfind('\n') {
+        Some(i) => &text[..=i],
+        None => "",
+    };
+    let mut out = Vec::new();
+    for (i, line) in complete.lines().enumerate() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        out.push(serde_json::from_str(line).map_err(|e| EvalError::File {
+            path: path.clone(),
+            message: format!("line {}: not an episode record: {e}", i + 1),
+        })?);
+    }
+    Ok((out, torn))
+}
+
+/// The append side of `episodes.jsonl`.
+pub struct RecordLog {
+    log: MetricsLog,
+}
+
+impl RecordLog {
+    /// Open `dir/episodes.jsonl` for appending, after dropping a torn last line; returns the
+    /// records already there.
+    pub fn open(dir: &Path) -> Result<(Self, Vec<EpisodeRecord>), EvalError> {
+        let path: PathBuf = dir.join(RECORDS);
+        let (records, torn) = read_records(dir)?;
+        if torn {
+            let text = std::fs::read_to_string(&path).map_err(EvalError::io(&path))?;
+            let keep = text.rfind('\n').map_or("", |i| &text[..=i]);
+            crate::util::fs::atomic_write(&path, keep.as_bytes()).map_err(EvalError::io(&path))?;
+        }
+        let log = MetricsLog::append(&path).map_err(EvalError::io(&path))?;
+        Ok((Self { log }, records))
+    }
+
+    pub fn append(&mut self, r: &EpisodeRecord) -> Result<(), EvalError> {
+        let v = serde_json::to_value(r).expect("record serialises");
+        let path = self.log.path().to_path_buf();
+        self.log.write(&v).map_err(EvalError::io(&path))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::plan::grid;
+
+    fn rec(item: &GridItem, attempt: u32, status: Status) -> EpisodeRecord {
+        let mut r = EpisodeRecord::failed(item, attempt, status, "x".into(), 0);
+        r.failure = None;
+        r
+    }
+
+    #[test]
+    fn states_count_attempts_and_never_redo_finished_episodes() {
+        let g = grid(&["t".into()], &[Shift::None], 3, 0);
+        let records = vec![
+            rec(&g[0], 0, Status::Ok),
+            rec(&g[1], 0, Status::Crashed),
+            rec(&g[2], 0, Status::Error),
+            rec(&g[2], 1, Status::Crashed),
+        ];
+        assert_eq!(
+            item_states(&g, &records, 2),
+            vec![
+                ItemState::Done,
+                ItemState::Todo { next_attempt: 1 },
+                ItemState::Lost
+            ]
+        );
+    }
+
+    #[test]
+    fn a_torn_last_line_is_dropped_and_the_log_extends() {
+        let dir = std::env::temp_dir().join(format!("storm-records-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let g = grid(&["t".into()], &[Shift::None], 2, 0);
+        let line = serde_json::to_string(&rec(&g[0], 0, Status::Ok)).unwrap();
+        std::fs::write(dir.join(RECORDS), format!("{line}\n{{\"task\":\"t\",\"sh")).unwrap();
+        let (mut log, old) = RecordLog::open(&dir).unwrap();
+        assert_eq!(old.len(), 1);
+        log.append(&rec(&g[1], 0, Status::Ok)).unwrap();
+        let (all, torn) = read_records(&dir).unwrap();
+        assert!(!torn);
+        assert_eq!(all.len(), 2);
+        assert_eq!(all[1].episode, 1);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}

@@ -1,0 +1,129 @@
+//! The episode loop: one episode of a [`Policy`] in an [`Env`], the same for `storm collect`
+//! (expert demonstrations), `storm rollout` and `storm eval`.
+//!
+//! Success is latched within the horizon (paper §IV-B: binary success per rollout): the episode
+//! counts as solved from the first step at which the simulator reports success, and with
+//! `stop_at_success` it ends there, as LeRobot's and LIBERO's evaluations end it.
+
+use std::time::Instant;
+
+use serde_json::Value;
+
+use super::EvalError;
+use crate::data::episodes::{EpisodeBuffer, Image};
+use crate::envs::{Env, EpisodeSpec, Frame};
+use crate::policy::Policy;
+
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeOptions {
+    /// End the episode at its first success (the success-rate protocol) instead of playing on
+    /// to the horizon.
+    pub stop_at_success: bool,
+    /// Keep every frame with its action, reward and success flag (for a dataset).
+    pub keep_frames: bool,
+    /// Keep this camera's images, first observation included (for a video).
+    pub video_camera: Option<String>,
+}
+
+/// What one episode gave.
+#[derive(Debug)]
+pub struct Outcome {
+    pub spec: EpisodeSpec,
+    /// What the reset drew (shift parameters, LIBERO's init state).
+    pub params: Value,
+    /// Actions applied.
+    pub steps: usize,
+    /// Latched success within the horizon.
+    pub success: bool,
+    /// Index of the step whose result was the first success.
+    pub success_step: Option<usize>,
+    pub wall_s: f64,
+    /// The frames, when [`EpisodeOptions::keep_frames`].
+    pub buffer: Option<EpisodeBuffer>,
+    /// The video camera's images, when [`EpisodeOptions::video_camera`].
+    pub video: Vec<Image>,
+    /// The last observation (the frame after the last action).
+    pub last: Frame,
+}
+
+/// Play one episode: reset `env` to `spec`, reset `policy` with the env's instruction and the
+/// episode's seed, then act until the horizon (or the first success). `on_step(t)` is called
+/// before action `t` is chosen.
+pub fn play_episode(
+    env: &mut dyn Env,
+    policy: &mut dyn Policy,
+    spec: &EpisodeSpec,
+    opts: &EpisodeOptions,
+    mut on_step: impl FnMut(usize),
+) -> Result<Outcome, EvalError> {
+    let t0 = Instant::now();
+    let mut obs = env.reset(spec)?;
+    let params = env.episode_params().clone();
+    policy.reset(env.instruction(), spec.seed)?;
+    let mut buffer = opts.keep_frames.then(EpisodeBuffer::new);
+    let mut video = Vec::new();
+    let keep_video = |frame: &Frame, video: &mut Vec<Image>| -> Result<(), EvalError> {
+        if let Some(cam) = &opts.video_camera {
+            let img = frame
+                .images
+                .iter()
+                .find(|i| &i.camera == cam)
+                .ok_or_else(|| {
+                    EvalError::Usage(format!(
+                        "video camera `{cam}` is not rendered (cameras: {})",
+                        frame
+                            .images
+                            .iter()
+                            .map(|i| i.camera.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", ")
+                    ))
+                })?;
+            video.push(img.clone());
+        }
+        Ok(())
+    };
+    keep_video(&obs.frame, &mut video)?;
+    let mut steps = 0;
+    let mut success_step = None;
+    loop {
+        on_step(steps);
+        let action = policy.act(&obs)?;
+        let step = env.step(&action)?;
+        if let Some(b) = buffer.as_mut() {
+            b.push(&obs.frame, &action, step.reward, step.success_now)?;
+        }
+        steps += 1;
+        if step.success && success_step.is_none() {
+            success_step = Some(steps - 1);
+        }
+        obs = step.observation;
+        keep_video(&obs.frame, &mut video)?;
+        if step.done || (opts.stop_at_success && step.success) {
+            break;
+        }
+    }
+    Ok(Outcome {
+        spec: spec.clone(),
+        params,
+        steps,
+        success: success_step.is_some(),
+        success_step,
+        wall_s: t0.elapsed().as_secs_f64(),
+        buffer,
+        video,
+        last: obs.frame,
+    })
+}
+
+/// The policy that `policy` names, for the task of `sim`: one of the fixed policies
+/// (`expert`, `zero`, `random`; [`crate::policy::fixed::FIXED`]).
+pub fn policy_for(policy: &str, sim: &mut super::sim::Sim) -> Result<Box<dyn Policy>, EvalError> {
+    let env = match sim {
+        super::sim::Sim::MetaWorld(_) => "metaworld",
+        super::sim::Sim::Libero(_) => "libero",
+    };
+    let task = sim.task().to_string();
+    let action_dim = sim.env().action_dim();
+    Ok(crate::policy::fixed::fixed(policy, env, &task, action_dim)?)
+}
