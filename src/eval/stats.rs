@@ -58,8 +58,11 @@ pub fn wilson(successes: usize, n: usize, z: f64) -> Option<(f64, f64)> {
     let denom = 1.0 + z2 / n_f;
     let centre = (p + z2 / (2.0 * n_f)) / denom;
     let half = z / denom * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt();
-    // Rounding can put the bounds a hair outside [0, 1] at 0/n and n/n.
-    Some(((centre - half).max(0.0), (centre + half).min(1.0)))
+    // At 0/n the lower bound is 0 and at n/n the upper is 1 exactly (centre = half there);
+    // rounding would put them a hair off, and a table would show 99.99… as "100.0" anyway.
+    let lo = if successes == 0 { 0.0 } else { (centre - half).max(0.0) };
+    let hi = if successes == n { 1.0 } else { (centre + half).min(1.0) };
+    Some((lo, hi))
 }
 
 #[cfg(test)]
