@@ -156,3 +156,9 @@ impl EvalError {
         }
     }
 }
+
+impl From<MetricError> for crate::pipeline::Error {
+    fn from(e: MetricError) -> Self {
+        crate::pipeline::Error::Other(Box::new(e))
+    }
+}
