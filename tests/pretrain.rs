@@ -307,4 +307,31 @@ fn cpu_config_learns_on_synth_scenes() {
             .count(),
         2
     );
+    assert_eq!(report["discovery"]["masks"], "decoder");
+    assert!(out.contains("Protocol: masks = the decoder's alpha masks"), "{out}");
+    // The paper's Table I protocol by name, stated in the table and the JSON.
+    let (ok, out, err) = common::storm(&[
+        "discover",
+        "--checkpoint",
+        &s(&root.join("trained")),
+        "--dataset",
+        "coco",
+        "--root",
+        &s(&data),
+        "--out",
+        &s(&root.join("paper.json")),
+        "--limit",
+        "8",
+        "--overlays",
+        "0",
+        "--preset",
+        "paper",
+    ]);
+    assert!(ok, "{err}");
+    assert!(out.contains("the paper's Table I protocol"), "{out}");
+    let paper: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("paper.json")).unwrap()).unwrap();
+    assert_eq!(paper["discovery"]["masks"], "slot-attention");
+    assert_eq!(paper["discovery"]["protocol"], "full");
+    assert!(paper["fg_ari"].as_f64().is_some(), "{paper}");
 }

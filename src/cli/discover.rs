@@ -33,6 +33,11 @@ pub enum ProtocolArg {
     Full,
 }
 
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum PresetArg {
+    Paper,
+}
+
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// A `storm pretrain` run folder (module.safetensors + module.json).
@@ -48,10 +53,16 @@ pub struct Args {
     /// Metrics JSON; the Markdown table goes next to it (`.md`), overlays into `<stem>-overlays/`.
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, value_enum, default_value = "decoder")]
-    pub masks: MasksArg,
-    #[arg(long, value_enum, default_value = "center-crop")]
-    pub protocol: ProtocolArg,
+    /// `paper`: the paper's Table I protocol (slot-attention masks resized to the original
+    /// image size), i.e. `--masks slot-attention --protocol full`.
+    #[arg(long, value_enum, conflicts_with_all = ["masks", "protocol"])]
+    pub preset: Option<PresetArg>,
+    /// Which masks are scored (default: decoder, what DINOSAUR and CTRL-O report).
+    #[arg(long, value_enum)]
+    pub masks: Option<MasksArg>,
+    /// Evaluation grid (default: center-crop, OCLF's).
+    #[arg(long, value_enum)]
+    pub protocol: Option<ProtocolArg>,
     /// GT resolution of the centre-crop protocol.
     #[arg(long, default_value_t = 320)]
     pub gt_size: usize,
@@ -111,14 +122,20 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     };
     let ds = Dataset::open(format, &args.root, args.ann.as_deref())?;
     let n = args.limit.map_or(ds.len(), |l| l.min(ds.len()));
+    let base = match args.preset {
+        Some(PresetArg::Paper) => DiscoveryConfig::paper(),
+        None => DiscoveryConfig::default(),
+    };
     let cfg = DiscoveryConfig {
         masks: match args.masks {
-            MasksArg::Decoder => MaskSource::Decoder,
-            MasksArg::SlotAttention => MaskSource::SlotAttention,
+            Some(MasksArg::Decoder) => MaskSource::Decoder,
+            Some(MasksArg::SlotAttention) => MaskSource::SlotAttention,
+            None => base.masks,
         },
         protocol: match args.protocol {
-            ProtocolArg::CenterCrop => Protocol::CenterCrop,
-            ProtocolArg::Full => Protocol::Full,
+            Some(ProtocolArg::CenterCrop) => Protocol::CenterCrop,
+            Some(ProtocolArg::Full) => Protocol::Full,
+            None => base.protocol,
         },
         gt_size: args.gt_size,
         condition: !args.unconditioned,
@@ -169,9 +186,13 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     }
     bar.finish_and_clear();
     let report = MetricsReport::new(&acc);
-    report.write_json(&args.out)?;
+    // The metrics JSON with the discovery protocol that produced it.
+    let mut json = serde_json::to_value(&report)?;
+    json["discovery"] = serde_json::to_value(&cfg)?;
+    json["discovery"]["description"] = cfg.describe().into();
+    crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
     let name = format!("STORM ({})", args.checkpoint.display());
-    let md = report.markdown(&name);
+    let md = format!("{}\n{}\n", report.markdown(&name), cfg.describe());
     crate::util::fs::atomic_write(&stem.with_extension("md"), md.as_bytes())?;
     print!("{md}");
     println!(

@@ -73,6 +73,46 @@ impl Default for DiscoveryConfig {
     }
 }
 
+impl DiscoveryConfig {
+    /// The paper's Table I protocol (§IV-A): "masks are extracted from the attention maps within
+    /// the Slot-Attention module and resized to the original image dimensions".
+    pub fn paper() -> Self {
+        Self {
+            masks: MaskSource::SlotAttention,
+            protocol: Protocol::Full,
+            ..Self::default()
+        }
+    }
+
+    /// One sentence naming the protocol, for the tables that report it.
+    pub fn describe(&self) -> String {
+        let masks = match self.masks {
+            MaskSource::Decoder => "the decoder's alpha masks",
+            MaskSource::SlotAttention => "the slot-attention maps (last iteration)",
+        };
+        let grid = match self.protocol {
+            Protocol::CenterCrop => format!(
+                "image resized (short side) and centre-cropped to the module's input; GT resized \
+                 (short side, nearest-exact) and centre-cropped to {0} x {0}; masks upsampled \
+                 bilinearly to it (OCLF's protocol)",
+                self.gt_size
+            ),
+            Protocol::Full => "image resized to the module's input; masks upsampled bilinearly \
+                 to each image's original size and scored against the GT there"
+                .to_string(),
+        };
+        let paper = (self.masks, self.protocol) == (MaskSource::SlotAttention, Protocol::Full);
+        format!(
+            "Protocol: masks = {masks}; {grid}{}.",
+            if paper {
+                " (the paper's Table I protocol)"
+            } else {
+                ""
+            }
+        )
+    }
+}
+
 /// One image's ground truth on the evaluation grid.
 #[derive(Debug, Clone, PartialEq)]
 pub struct GtImage {
