@@ -189,15 +189,53 @@ impl TapRetried for Value {
     }
 }
 
+/// A suite file as a user writes one: the grid of [`BASE`] with its default shifts and episodes.
+fn tiny_suite(dir: &Path) -> PathBuf {
+    let p = dir.join("tiny.toml");
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(
+        &p,
+        "description = \"reach, 2 settings\"\nenv = \"metaworld\"\ntasks = [\"reach-v3\"]\n\
+         shifts = [\"none\", \"lighting:dark\"]\nepisodes = 3\nhorizon = 45\n",
+    )
+    .unwrap();
+    p
+}
+
 #[test]
-fn shards_merged_by_report_equal_the_unsharded_run() {
-    let (whole, s0, s1, zero) = (dir("whole"), dir("s0"), dir("s1"), dir("zero"));
-    ok(&eval(&whole, "expert", &[]));
-    ok(&eval(&s0, "expert", &["--shard", "0/2"]));
-    ok(&eval(&s1, "expert", &["--shard", "1/2", "--workers", "2"]));
+fn shards_from_the_slurm_script_merged_by_report_equal_the_unsharded_run() {
+    let root = dir("shards");
+    let suite = tiny_suite(&root);
+    let suite = suite.to_str().unwrap();
+    let whole = root.join("whole");
+    let mut c = storm();
+    c.args(["eval", "--policy", "expert", "--suite", suite, "--size", "32", "--out"])
+        .arg(&whole);
+    ok(&c.output().unwrap());
+    // The job-array script, as Slurm would run its two array tasks (one with 2 workers).
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/eval-slurm.sh");
+    for (i, cpus) in [(0, "1"), (1, "2")] {
+        let o = Command::new("bash")
+            .arg(&script)
+            .args(["expert", suite])
+            .arg(root.join("array"))
+            .args(["--size", "32"])
+            .env("STORM", env!("CARGO_BIN_EXE_storm"))
+            .env("SLURM_ARRAY_TASK_COUNT", "2")
+            .env("SLURM_ARRAY_TASK_ID", i.to_string())
+            .env("SLURM_CPUS_PER_TASK", cpus)
+            .output()
+            .unwrap();
+        ok(&o);
+    }
+    let (s0, s1) = (root.join("array/shard-0"), root.join("array/shard-1"));
     assert_eq!(common::read_jsonl(&s0.join("episodes.jsonl")).len(), 3);
-    ok(&eval(&zero, "zero", &[]));
-    let (md, j) = (whole.join("report.md"), whole.join("report.json"));
+    let zero = root.join("zero");
+    let mut c = storm();
+    c.args(["eval", "--policy", "zero", "--suite", suite, "--size", "32", "--out"])
+        .arg(&zero);
+    ok(&c.output().unwrap());
+    let (md, j) = (root.join("report.md"), root.join("report.json"));
     let o = storm()
         .arg("report")
         .args([&s1, &s0, &zero])
