@@ -16,7 +16,15 @@ fn storm() -> Command {
     Command::new(env!("CARGO_BIN_EXE_storm"))
 }
 
-const BASE: &[&str] = &["eval", "--tasks", "reach-v3", "--horizon", "45", "--size", "32"];
+const BASE: &[&str] = &[
+    "eval",
+    "--tasks",
+    "reach-v3",
+    "--horizon",
+    "45",
+    "--size",
+    "32",
+];
 
 /// `BASE` for `policy` into `out`; 3 episodes of `none` and `lighting:dark` unless `extra` says.
 fn eval_cmd(out: &Path, policy: &str, extra: &[&str]) -> Command {
@@ -93,12 +101,22 @@ fn same_seeds_give_same_outcomes_and_a_killed_run_resumes_to_the_same_results() 
     let wins = ra.iter().filter(|r| r["success"] == true).count();
     assert!(wins > 0 && wins < 6, "{wins} of 6 succeeded: {ra:?}");
     // Shift parameters come from the seed and are recorded.
-    let dark: Vec<&Value> = ra.iter().filter(|r| r["shift"] == "lighting:dark").collect();
-    assert!(dark[0]["params"]["diffuse_scale"].is_number(), "{:?}", dark[0]);
+    let dark: Vec<&Value> = ra
+        .iter()
+        .filter(|r| r["shift"] == "lighting:dark")
+        .collect();
+    assert!(
+        dark[0]["params"]["diffuse_scale"].is_number(),
+        "{:?}",
+        dark[0]
+    );
     assert_ne!(dark[0]["params"], dark[1]["params"]);
     let r = json(&results(&a));
     assert_eq!(r["totals"]["finished"], 6);
-    assert!(r["definitions"][1].as_str().unwrap().starts_with("OOD = mean over"));
+    assert!(r["definitions"][1]
+        .as_str()
+        .unwrap()
+        .starts_with("OOD = mean over"));
 
     // Kill the evaluation after its first finished episode, then resume it.
     let mut child = eval_cmd(&c, "expert", &[])
@@ -109,7 +127,10 @@ fn same_seeds_give_same_outcomes_and_a_killed_run_resumes_to_the_same_results() 
     let log = c.join("episodes.jsonl");
     let t0 = Instant::now();
     while std::fs::read_to_string(&log).map_or(0, |t| t.lines().count()) < 1 {
-        assert!(t0.elapsed() < Duration::from_secs(120), "no episode finished");
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "no episode finished"
+        );
         std::thread::sleep(Duration::from_millis(50));
     }
     child.kill().unwrap();
@@ -141,7 +162,9 @@ fn a_worker_killed_mid_episode_is_recorded_and_retried_never_counted() {
     let all = common::read_jsonl(&crash.join("episodes.jsonl"));
     let crashed: Vec<&Value> = all.iter().filter(|r| r["status"] == "crashed").collect();
     assert_eq!(crashed.len(), 2, "episode 1 of both shifts: {all:?}");
-    assert!(crashed.iter().all(|r| r["success"] == false && r["episode"] == 1));
+    assert!(crashed
+        .iter()
+        .all(|r| r["success"] == false && r["episode"] == 1));
     assert!(
         crashed[0]["failure"].as_str().unwrap().contains("SIGABRT"),
         "{:?}",
@@ -151,7 +174,10 @@ fn a_worker_killed_mid_episode_is_recorded_and_retried_never_counted() {
     let r = json(&results(&crash));
     assert_eq!(r["totals"]["retried"], 2);
     assert_eq!(r["totals"]["lost"], 0);
-    assert_eq!(r["cells"], json(&results(&clean))["cells"].clone().tap_retried(1));
+    assert_eq!(
+        r["cells"],
+        json(&results(&clean))["cells"].clone().tap_retried(1)
+    );
     let md = std::fs::read_to_string(crash.join("results.md")).unwrap();
     assert!(md.contains("6 of 6 finished, 2 retried, 0 lost"), "{md}");
 
@@ -209,8 +235,10 @@ fn shards_from_the_slurm_script_merged_by_report_equal_the_unsharded_run() {
     let suite = suite.to_str().unwrap();
     let whole = root.join("whole");
     let mut c = storm();
-    c.args(["eval", "--policy", "expert", "--suite", suite, "--size", "32", "--out"])
-        .arg(&whole);
+    c.args([
+        "eval", "--policy", "expert", "--suite", suite, "--size", "32", "--out",
+    ])
+    .arg(&whole);
     ok(&c.output().unwrap());
     // The job-array script, as Slurm would run its two array tasks (one with 2 workers).
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/eval-slurm.sh");
@@ -232,8 +260,10 @@ fn shards_from_the_slurm_script_merged_by_report_equal_the_unsharded_run() {
     assert_eq!(common::read_jsonl(&s0.join("episodes.jsonl")).len(), 3);
     let zero = root.join("zero");
     let mut c = storm();
-    c.args(["eval", "--policy", "zero", "--suite", suite, "--size", "32", "--out"])
-        .arg(&zero);
+    c.args([
+        "eval", "--policy", "zero", "--suite", suite, "--size", "32", "--out",
+    ])
+    .arg(&zero);
     ok(&c.output().unwrap());
     let (md, j) = (root.join("report.md"), root.join("report.json"));
     let o = storm()
@@ -253,11 +283,17 @@ fn shards_from_the_slurm_script_merged_by_report_equal_the_unsharded_run() {
     assert_eq!(merged[0]["ood"], w["ood"]);
     assert_eq!(merged[0]["shards"].as_array().unwrap().len(), 2);
     let text = std::fs::read_to_string(&md).unwrap();
-    assert!(text.contains("| Visual model | MetaWorld ID ↑ | MetaWorld OOD ↑ |"), "{text}");
+    assert!(
+        text.contains("| Visual model | MetaWorld ID ↑ | MetaWorld OOD ↑ |"),
+        "{text}"
+    );
     assert!(text.contains("| zero | 0.0 | 0.0 |"), "{text}");
     // The expert's ID rate, with its delta to the zero policy, 3 episodes: unresolved.
     let id = 100.0 * w["id"]["mean"].as_f64().unwrap();
-    assert!(text.contains(&format!("| expert | {id:.1} (~+{id:.1}) |")), "{text}");
+    assert!(
+        text.contains(&format!("| expert | {id:.1} (~+{id:.1}) |")),
+        "{text}"
+    );
     // The same shard twice is refused.
     let o = storm()
         .arg("report")
@@ -275,12 +311,19 @@ fn bad_input_is_refused_before_any_rollout() {
     ok(&eval(&d, "zero", &["--episodes", "1", "--shifts", "none"]));
     let before = std::fs::read_to_string(d.join("episodes.jsonl")).unwrap();
     // Another policy into the same folder: refused, naming the difference, records untouched.
-    let err = failed(&eval(&d, "random", &["--episodes", "1", "--shifts", "none"]));
+    let err = failed(&eval(
+        &d,
+        "random",
+        &["--episodes", "1", "--shifts", "none"],
+    ));
     assert!(err.contains("another evaluation"), "{err}");
     assert!(err.contains("policy"), "{err}");
     let err = failed(&eval(&d, "zero", &["--episodes", "2", "--shifts", "none"]));
     assert!(err.contains("episodes: 1 there, 2 now"), "{err}");
-    assert_eq!(std::fs::read_to_string(d.join("episodes.jsonl")).unwrap(), before);
+    assert_eq!(
+        std::fs::read_to_string(d.join("episodes.jsonl")).unwrap(),
+        before
+    );
     // A folder that is not an evaluation.
     let other = dir("other");
     std::fs::create_dir_all(&other).unwrap();
@@ -304,8 +347,15 @@ fn bad_input_is_refused_before_any_rollout() {
         .arg(&fresh);
     assert!(failed(&c.output().unwrap()).contains("expected one of expert, zero, random"));
     let mut c = storm();
-    c.args(["eval", "--policy", "zero", "--suite", "metaworld11", "--out"])
-        .arg(&fresh);
+    c.args([
+        "eval",
+        "--policy",
+        "zero",
+        "--suite",
+        "metaworld11",
+        "--out",
+    ])
+    .arg(&fresh);
     assert!(failed(&c.output().unwrap()).contains("unknown suite `metaworld11`"));
     assert!(!fresh.exists(), "a refused evaluation left a folder");
 }

@@ -308,7 +308,10 @@ fn cpu_config_learns_on_synth_scenes() {
         2
     );
     assert_eq!(report["discovery"]["masks"], "decoder");
-    assert!(out.contains("Protocol: masks = the decoder's alpha masks"), "{out}");
+    assert!(
+        out.contains("Protocol: masks = the decoder's alpha masks"),
+        "{out}"
+    );
     // The paper's Table I protocol by name, stated in the table and the JSON.
     let (ok, out, err) = common::storm(&[
         "discover",

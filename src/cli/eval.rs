@@ -98,10 +98,7 @@ pub struct Args {
 fn manifest(args: &Args, venv: Option<&Path>) -> Result<Manifest> {
     let policy = args.policy.clone().expect("clap requires --policy");
     if !FIXED.contains(&policy.as_str()) {
-        bail!(
-            "--policy `{policy}`: expected one of {}",
-            FIXED.join(", ")
-        );
+        bail!("--policy `{policy}`: expected one of {}", FIXED.join(", "));
     }
     let suite = args.suite.as_deref().map(Suite::load).transpose()?;
     let env = match (&suite, &args.env) {
@@ -199,7 +196,9 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     let dir = args.out.clone().expect("clap requires --out");
     m.claim(&dir)?;
     let (mut log, mut records) = RecordLog::open(&dir)?;
-    let items = m.shard.take(grid(&m.tasks, &m.shifts, m.episodes, m.seed_base));
+    let items = m
+        .shard
+        .take(grid(&m.tasks, &m.shifts, m.episodes, m.seed_base));
     let states = item_states(&items, &records, m.max_attempts);
     let jobs: Vec<Job> = items
         .iter()

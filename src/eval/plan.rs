@@ -133,7 +133,10 @@ mod tests {
         let tasks = vec!["a".to_string(), "b".to_string()];
         let g = grid(&tasks, &[Shift::None, Shift::Texture], 3, 100);
         assert_eq!(g.len(), 12);
-        assert_eq!((g[4].task.as_str(), g[4].shift, g[4].episode, g[4].seed), ("a", Shift::Texture, 1, 101));
+        assert_eq!(
+            (g[4].task.as_str(), g[4].shift, g[4].episode, g[4].seed),
+            ("a", Shift::Texture, 1, 101)
+        );
         let s: Shard = "1/3".parse().unwrap();
         let part = s.take(g.clone());
         assert_eq!(part.len(), 4);
@@ -155,7 +158,9 @@ mod tests {
         demo.insert("reach-v3".to_string(), vec![0, 1000, 2000]);
         let tasks = vec!["reach-v3".to_string()];
         assert!(check_seed_overlap(&demo, &tasks, 1_000_000..1_000_050).is_ok());
-        let e = check_seed_overlap(&demo, &tasks, 950..1050).unwrap_err().to_string();
+        let e = check_seed_overlap(&demo, &tasks, 950..1050)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("reach-v3: 1 seed(s) (1000)"), "{e}");
         assert!(e.contains("--allow-seed-overlap"), "{e}");
     }

@@ -141,7 +141,10 @@ impl Manifest {
 fn short(v: &Value) -> String {
     let s = v.to_string();
     if s.len() > 80 {
-        format!("{}…", &s[..s.char_indices().nth(80).map_or(s.len(), |(i, _)| i)])
+        format!(
+            "{}…",
+            &s[..s.char_indices().nth(80).map_or(s.len(), |(i, _)| i)]
+        )
     } else {
         s
     }
@@ -188,7 +191,13 @@ impl EpisodeRecord {
     }
 
     /// A record for an attempt that did not run to its end.
-    pub fn failed(item: &GridItem, attempt: u32, status: Status, why: String, worker: usize) -> Self {
+    pub fn failed(
+        item: &GridItem,
+        attempt: u32,
+        status: Status,
+        why: String,
+        worker: usize,
+    ) -> Self {
         Self {
             task: item.task.clone(),
             shift: item.shift,
@@ -220,7 +229,11 @@ pub enum ItemState {
 }
 
 /// The state of each of `items` (same order).
-pub fn item_states(items: &[GridItem], records: &[EpisodeRecord], max_attempts: u32) -> Vec<ItemState> {
+pub fn item_states(
+    items: &[GridItem],
+    records: &[EpisodeRecord],
+    max_attempts: u32,
+) -> Vec<ItemState> {
     let mut by_key: HashMap<(String, Shift, usize), (bool, u32)> = HashMap::new();
     for r in records {
         let e = by_key.entry(r.key()).or_insert((false, 0));

@@ -94,8 +94,10 @@ impl Results {
                 )));
             }
         }
-        let shards: BTreeSet<(usize, usize)> =
-            runs.iter().map(|(r, _)| (r.shard.index, r.shard.count)).collect();
+        let shards: BTreeSet<(usize, usize)> = runs
+            .iter()
+            .map(|(r, _)| (r.shard.index, r.shard.count))
+            .collect();
         let counts: BTreeSet<usize> = shards.iter().map(|s| s.1).collect();
         if counts.len() > 1 {
             return Err(EvalError::Usage(format!(
@@ -270,7 +272,10 @@ impl Results {
 
     /// Write `results.json` and `results.md` into `dir`, atomically.
     pub fn write(&self, dir: &Path) -> Result<(), EvalError> {
-        for (name, text) in [("results.json", self.to_json()), ("results.md", self.markdown())] {
+        for (name, text) in [
+            ("results.json", self.to_json()),
+            ("results.md", self.markdown()),
+        ] {
             let p = dir.join(name);
             crate::util::fs::atomic_write(&p, text.as_bytes()).map_err(EvalError::io(&p))?;
         }
@@ -459,9 +464,21 @@ mod tests {
             episode: k,
             seed: k as u64,
         };
-        v.push(EpisodeRecord::failed(&item("b", Shift::Texture, 3), 0, Status::Crashed, "signal 9".into(), 0));
+        v.push(EpisodeRecord::failed(
+            &item("b", Shift::Texture, 3),
+            0,
+            Status::Crashed,
+            "signal 9".into(),
+            0,
+        ));
         for a in 0..2 {
-            v.push(EpisodeRecord::failed(&item("a", Shift::Texture, 0), a, Status::Error, "raised".into(), 0));
+            v.push(EpisodeRecord::failed(
+                &item("a", Shift::Texture, 0),
+                a,
+                Status::Error,
+                "raised".into(),
+                0,
+            ));
         }
         v
     }
@@ -470,7 +487,15 @@ mod tests {
     fn rates_means_and_counts_by_hand() {
         let r = Results::from_runs(&[(manifest("m", Shard::WHOLE), records())]).unwrap();
         let a_tex = &r.cells[1];
-        assert_eq!((a_tex.rate.successes, a_tex.rate.n, a_tex.planned, a_tex.lost), (2, 3, 4, 1));
+        assert_eq!(
+            (
+                a_tex.rate.successes,
+                a_tex.rate.n,
+                a_tex.planned,
+                a_tex.lost
+            ),
+            (2, 3, 4, 1)
+        );
         // ID: mean of 4/4 and 3/4 = 0.875; pooled 7/8.
         let id = r.id.as_ref().unwrap();
         assert_eq!(id.mean, Some(0.875));
@@ -490,8 +515,14 @@ mod tests {
         );
         let md = r.markdown();
         // 4/4: Wilson lower bound 1 / (1 + z²/4) = 1 / 1.960365 = 0.5101, upper 1.
-        assert!(md.contains("| a | 100.0 [51.0, 100.0] n=4 | 66.7 [20.8, 93.9] n=3 |"), "{md}");
-        assert!(md.contains("**mean** | **87.5 [52.9, 97.8] n=8** |"), "{md}");
+        assert!(
+            md.contains("| a | 100.0 [51.0, 100.0] n=4 | 66.7 [20.8, 93.9] n=3 |"),
+            "{md}"
+        );
+        assert!(
+            md.contains("**mean** | **87.5 [52.9, 97.8] n=8** |"),
+            "{md}"
+        );
         assert!(md.contains("15 of 16 finished, 2 retried, 1 lost"), "{md}");
         assert!(md.contains("OOD = mean over the visual shifts"), "{md}");
     }
@@ -500,23 +531,44 @@ mod tests {
     fn shards_merge_to_the_whole_and_tables_flag_unresolved_deltas() {
         let whole = Results::from_runs(&[(manifest("m", Shard::WHOLE), records())]).unwrap();
         let (s0, s1) = (Shard { index: 0, count: 2 }, Shard { index: 1, count: 2 });
-        let g = grid(&["a".into(), "b".into()], &[Shift::None, Shift::Texture], 4, 0);
+        let g = grid(
+            &["a".into(), "b".into()],
+            &[Shift::None, Shift::Texture],
+            4,
+            0,
+        );
         let part = |s: Shard| -> Vec<EpisodeRecord> {
             let keys: Vec<_> = s.take(g.clone()).iter().map(GridItem::key).collect();
-            records().into_iter().filter(|r| keys.contains(&r.key())).collect()
+            records()
+                .into_iter()
+                .filter(|r| keys.contains(&r.key()))
+                .collect()
         };
         let merged =
-            Results::from_runs(&[(manifest("m", s1), part(s1)), (manifest("m", s0), part(s0))]).unwrap();
+            Results::from_runs(&[(manifest("m", s1), part(s1)), (manifest("m", s0), part(s0))])
+                .unwrap();
         assert_eq!(merged.cells, whole.cells);
-        assert_eq!((merged.id.clone(), merged.ood.clone()), (whole.id.clone(), whole.ood.clone()));
+        assert_eq!(
+            (merged.id.clone(), merged.ood.clone()),
+            (whole.id.clone(), whole.ood.clone())
+        );
         // Another model: everything solved. ID 100 vs 87.5 at n = 8: intervals overlap.
-        let all: Vec<EpisodeRecord> = g.iter().map(|i| ok(&i.task, i.shift, i.episode, true)).collect();
+        let all: Vec<EpisodeRecord> = g
+            .iter()
+            .map(|i| ok(&i.task, i.shift, i.episode, true))
+            .collect();
         let best = Results::from_runs(&[(manifest("best", Shard::WHOLE), all)]).unwrap();
         let t = comparison_table(&[whole.clone(), best], Some("m")).unwrap();
-        assert!(t.contains("| Visual model | MetaWorld ID ↑ | MetaWorld OOD ↑ |"), "{t}");
+        assert!(
+            t.contains("| Visual model | MetaWorld ID ↑ | MetaWorld OOD ↑ |"),
+            "{t}"
+        );
         assert!(t.contains("| m | 87.5 | 45.8 |"), "{t}");
         // OOD 100 vs 45.8: 8/8 [67.6, 100] and 3/7 [15.8, 75.0] overlap too.
-        assert!(t.contains("| best | 100.0 (~+12.5) | 100.0 (~+54.2) |"), "{t}");
+        assert!(
+            t.contains("| best | 100.0 (~+12.5) | 100.0 (~+54.2) |"),
+            "{t}"
+        );
         assert!(t.contains("cannot resolve"), "{t}");
         assert!(comparison_table(&[whole], Some("x")).is_err());
     }

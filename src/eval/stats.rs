@@ -60,8 +60,16 @@ pub fn wilson(successes: usize, n: usize, z: f64) -> Option<(f64, f64)> {
     let half = z / denom * (p * (1.0 - p) / n_f + z2 / (4.0 * n_f * n_f)).sqrt();
     // At 0/n the lower bound is 0 and at n/n the upper is 1 exactly (centre = half there);
     // rounding would put them a hair off, and a table would show 99.99… as "100.0" anyway.
-    let lo = if successes == 0 { 0.0 } else { (centre - half).max(0.0) };
-    let hi = if successes == n { 1.0 } else { (centre + half).min(1.0) };
+    let lo = if successes == 0 {
+        0.0
+    } else {
+        (centre - half).max(0.0)
+    };
+    let hi = if successes == n {
+        1.0
+    } else {
+        (centre + half).min(1.0)
+    };
     Some((lo, hi))
 }
 

@@ -15,7 +15,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "metaworld10",
         include_str!("../../configs/suites/metaworld10.toml"),
     ),
-    ("libero90", include_str!("../../configs/suites/libero90.toml")),
+    (
+        "libero90",
+        include_str!("../../configs/suites/libero90.toml"),
+    ),
     (
         "libero-spatial",
         include_str!("../../configs/suites/libero-spatial.toml"),
@@ -28,8 +31,14 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "libero-goal",
         include_str!("../../configs/suites/libero-goal.toml"),
     ),
-    ("libero-10", include_str!("../../configs/suites/libero-10.toml")),
-    ("cpu-smoke", include_str!("../../configs/suites/cpu-smoke.toml")),
+    (
+        "libero-10",
+        include_str!("../../configs/suites/libero-10.toml"),
+    ),
+    (
+        "cpu-smoke",
+        include_str!("../../configs/suites/cpu-smoke.toml"),
+    ),
 ];
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -59,7 +68,11 @@ impl Suite {
     /// A built-in suite by name, or a TOML file by path.
     pub fn load(name_or_path: &str) -> Result<Self, EvalError> {
         if let Some((name, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
-            return Self::parse(text, name, Path::new(&format!("configs/suites/{name}.toml")));
+            return Self::parse(
+                text,
+                name,
+                Path::new(&format!("configs/suites/{name}.toml")),
+            );
         }
         let path = Path::new(name_or_path);
         if !path.is_file() {
@@ -122,7 +135,10 @@ mod tests {
         assert_eq!((mw.tasks.len(), mw.shifts.len(), mw.episodes), (10, 4, 50));
         assert_eq!(mw.shifts[0], Shift::None);
         let smoke = Suite::load("cpu-smoke").unwrap();
-        assert_eq!((smoke.tasks.len(), smoke.shifts.len(), smoke.episodes), (2, 2, 10));
+        assert_eq!(
+            (smoke.tasks.len(), smoke.shifts.len(), smoke.episodes),
+            (2, 2, 10)
+        );
         assert!(Suite::load("metaworld11")
             .unwrap_err()
             .to_string()

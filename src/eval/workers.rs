@@ -52,11 +52,17 @@ pub enum Reply {
     Record(EpisodeRecord),
 }
 
+/// Builds the policy for the task of a freshly built simulator.
+pub type PolicyFactory = dyn Fn(&Manifest, &mut Sim) -> Result<Box<dyn Policy>, EvalError>;
+
 fn send(reply: &Reply) {
     let line = serde_json::to_string(reply).expect("reply serialises");
     let mut out = std::io::stdout().lock();
     // A parent that went away leaves nobody to report to: the worker ends with the pipe.
-    if writeln!(out, "{PREFIX}{line}").and_then(|_| out.flush()).is_err() {
+    if writeln!(out, "{PREFIX}{line}")
+        .and_then(|_| out.flush())
+        .is_err()
+    {
         std::process::exit(0);
     }
 }
@@ -66,7 +72,7 @@ fn send(reply: &Reply) {
 pub fn serve(
     dir: &Path,
     worker: usize,
-    make_policy: &dyn Fn(&Manifest, &mut Sim) -> Result<Box<dyn Policy>, EvalError>,
+    make_policy: &PolicyFactory,
 ) -> Result<(), EvalError> {
     let m = Manifest::read(dir)?;
     let abort: Option<(usize, bool)> = std::env::var(ABORT_ENV).ok().and_then(|v| {
@@ -132,9 +138,8 @@ pub fn serve(
                 steps: out.steps,
                 params: out.params,
                 wall_s: out.wall_s,
-                failure: (!out.success).then(|| {
-                    format!("no success within the horizon ({} steps)", out.steps)
-                }),
+                failure: (!out.success)
+                    .then(|| format!("no success within the horizon ({} steps)", out.steps)),
                 video,
                 worker,
             })
@@ -271,7 +276,9 @@ fn drive(
         startup_failures = 0;
         while let Some(job) = pop() {
             let line = serde_json::to_string(&job).expect("job serialises");
-            let sent = writeln!(stdin, "{line}").and_then(|_| stdin.flush()).is_ok();
+            let sent = writeln!(stdin, "{line}")
+                .and_then(|_| stdin.flush())
+                .is_ok();
             let reply = if sent { next() } else { None };
             match reply {
                 Some(Reply::Record(r)) => {
@@ -304,7 +311,9 @@ fn drive(
         drop(stdin);
         let status = child.wait().map_err(|e| e.to_string())?;
         if !status.success() {
-            return Err(format!("worker {i} exited with {status} after its last episode"));
+            return Err(format!(
+                "worker {i} exited with {status} after its last episode"
+            ));
         }
         return Ok(());
     }
