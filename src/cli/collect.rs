@@ -5,7 +5,8 @@
 //! their seeds recorded. Slots are independent, so a rerun skips the slots already on disk
 //! (resume), and `--workers N` runs N processes of this binary that take every N-th slot, each
 //! with its own interpreter and GL context (a GL context does not survive a fork, and two
-//! threads would serialise on the GIL anyway). An episode stops at the first success.
+//! threads would serialise on the GIL anyway). An episode stops at the first success; each is
+//! played by the library's episode loop (`eval::rollout::play_episode`) with the `Expert` policy.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

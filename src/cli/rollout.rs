@@ -10,6 +10,9 @@
 //! written to `--out` when given (our episode format, `storm data inspect --format episodes`),
 //! and one JSON line per episode plus a summary line goes to `--log`.
 //!
+//! The episode loop is the library's (`eval::rollout::play_episode`), the one `storm collect`
+//! and `storm eval` use; this file wires flags, the dataset writer and the log.
+//!
 //! `storm tasks --env metaworld|libero [--suite S]` lists the tasks with their instructions.
 
 use std::path::{Path, PathBuf};

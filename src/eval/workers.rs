@@ -69,11 +69,7 @@ fn send(reply: &Reply) {
 
 /// The worker side: serve jobs from stdin until it closes. `make_policy(task, sim)` builds the
 /// policy for a task; the interpreter must be started.
-pub fn serve(
-    dir: &Path,
-    worker: usize,
-    make_policy: &PolicyFactory,
-) -> Result<(), EvalError> {
+pub fn serve(dir: &Path, worker: usize, make_policy: &PolicyFactory) -> Result<(), EvalError> {
     let m = Manifest::read(dir)?;
     let abort: Option<(usize, bool)> = std::env::var(ABORT_ENV).ok().and_then(|v| {
         let (k, always) = match v.split_once(':') {
