@@ -401,6 +401,27 @@ fn bad_inputs_are_refused_with_the_file_and_field() {
             && err.contains(".safetensors"),
         "{err}"
     );
+    // A module trained on other backbones (here: another input size) than the config names.
+    let c4 = root.join("models.toml");
+    std::fs::write(
+        &c4,
+        std::fs::read_to_string(&cfg)
+            .unwrap()
+            .replace("image_size = 112", "image_size = 224"),
+    )
+    .unwrap();
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--config",
+        c4.to_str().unwrap(),
+        "--demos",
+        demos.to_str().unwrap(),
+        "--module",
+        m,
+        "--out",
+        root.join("v").to_str().unwrap(),
+    ]);
+    assert!(!ok && err.contains("not the backbones the module"), "{err}");
     // Episodes shorter than the history.
     let c3 = root.join("hist.toml");
     std::fs::write(
@@ -423,7 +444,7 @@ fn bad_inputs_are_refused_with_the_file_and_field() {
     ]);
     assert!(!ok && err.contains("shorter than policy.history"), "{err}");
     // Nothing was written for refused runs.
-    for d in ["x", "y", "z", "w"] {
+    for d in ["x", "y", "z", "w", "v"] {
         assert!(!root.join(d).join("ckpt").exists(), "{d}");
     }
     // --resume where there is no run.
@@ -581,6 +602,65 @@ fn every_visual_model_trains_and_storm_and_blind_policies_play_through_rollout()
         assert_eq!(s["episodes"], 2);
         assert_eq!(s["policy"], visual);
     }
+    // storm eval on the trained storm policy: in distribution and under a shift, its camera
+    // and frame size taken from the policy, then merged by storm report with the blind one.
+    let policy = root.join("storm");
+    let ev = root.join("eval-storm");
+    let eval = |policy: &Path, out: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "eval",
+            "--policy",
+            policy.to_str().unwrap(),
+            "--tasks",
+            "drawer-open-v3",
+            "--shifts",
+            "none,lighting:dark",
+            "--episodes",
+            "2",
+            "--horizon",
+            "40",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        storm(&a)
+    };
+    let (ok, _, err) = eval(&policy, &ev, &[]);
+    assert!(ok, "{err}");
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ev.join("results.json")).unwrap()).unwrap();
+    assert_eq!(r["name"], "storm");
+    let cells = r["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 2);
+    for c in cells {
+        assert_eq!(c["rate"]["n"], 2, "{c}");
+    }
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(ev.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(
+        m["sim"]["render"]["height"], 112,
+        "the policy's frame size is the default"
+    );
+    assert!(m["policy_fingerprint"].is_string());
+    // The demonstrations' seeds (collect: 1000·slot + attempt from 0) are refused as evaluation seeds.
+    let (ok, _, err) = eval(&policy, &root.join("eval-overlap"), &["--seed-base", "0"]);
+    assert!(!ok && err.contains("seed"), "{err}");
+    assert!(!root.join("eval-overlap").join("episodes.jsonl").exists());
+    let en = root.join("eval-none");
+    let (ok, _, err) = eval(&root.join("none"), &en, &[]);
+    assert!(ok, "{err}");
+    let table = root.join("table.md");
+    run(&[
+        "report",
+        ev.to_str().unwrap(),
+        en.to_str().unwrap(),
+        "--baseline",
+        "none",
+        "--out",
+        table.to_str().unwrap(),
+    ]);
+    let t = std::fs::read_to_string(&table).unwrap();
+    assert!(t.contains("storm") && t.contains("none"), "{t}");
 }
 
 #[test]

@@ -920,8 +920,13 @@ pub fn resolve_models(
         let (m, map, info) = load_module(dir, device)?;
         let models = FrozenModels::load_for(&info, &opts.backbones, device)?;
         if let Some(c) = &cfg.models {
-            let mine = FrozenModels::load(c, device)?;
-            if mine.fingerprints()? != models.fingerprints()?
+            // Compared by content, without loading the config's models a second time.
+            let fp = |spec: &str| -> Result<String> {
+                Ok(crate::backbones::Weights::resolve(spec)?.fingerprint()?)
+            };
+            let want = models.fingerprints()?;
+            if fp(&c.dinov2)? != want.dinov2
+                || fp(&c.clip)? != want.clip
                 || c.image_size != info.models.image_size
             {
                 return Err(err(format!(
