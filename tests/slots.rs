@@ -148,3 +148,35 @@ fn initial_weights_are_a_function_of_the_seed() {
     assert_eq!(diff(&a, &b), 0.0);
     assert!(diff(&a, &c) > 0.0);
 }
+
+#[test]
+fn encode_gives_forwards_slots_and_masks_and_decode_its_reconstruction() {
+    let dev = Device::Cpu;
+    for kind in [ConditioningKind::Nouns, ConditioningKind::SharedGaussian] {
+        let cfg = tiny(kind);
+        let map = VarMap::new();
+        let m = StormModule::new(&cfg, trainable(&map, Rng::new(0), &dev)).unwrap();
+        let (feats, _, init) = batch(&cfg, &dev);
+        let out = m.forward(&feats, &init, &mut Rng::new(5)).unwrap();
+        let (slots, masks) = m.encode(&feats, &init, &mut Rng::new(5)).unwrap();
+        let (rec, dmasks) = m.decode(&slots).unwrap();
+        for (a, b) in [
+            (&out.slots, &slots),
+            (&out.attn_masks, &masks),
+            (&out.reconstruction, &rec),
+            (&out.decoder_masks, &dmasks),
+        ] {
+            let d: f32 = (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .max(0)
+                .unwrap()
+                .to_scalar()
+                .unwrap();
+            assert_eq!(d, 0.0, "{kind:?}");
+        }
+    }
+}

@@ -336,11 +336,8 @@ fn closed_loop(args: Args, device: &Device) -> Result<()> {
             let t0 = Instant::now();
             let f = dino.patch_features(&x)?.detach();
             let t1 = Instant::now();
-            let out = module.forward(&f, &init, &mut noise)?;
-            let tok = Tensor::cat(
-                &[out.slots.detach(), enc.forward(&out.attn_masks.detach())?],
-                2,
-            )?;
+            let (slots, masks) = module.encode(&f, &init, &mut noise)?;
+            let tok = Tensor::cat(&[slots.detach(), enc.forward(&masks.detach())?], 2)?;
             let t2 = Instant::now();
             let visual = Tensor::cat(&[hist.clone(), tok.unsqueeze(1)?], 1)?;
             let chunk = net.predict(&PolicyInput {

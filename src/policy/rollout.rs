@@ -211,9 +211,9 @@ impl LearnedPolicy {
                 } else {
                     let module = self.module.as_ref().expect("slot module");
                     let init = self.init.as_ref().expect("reset first");
-                    let out = module.forward(&feats, init, &mut self.noise)?;
-                    let code = self.mask_encoder.forward(&out.attn_masks)?;
-                    Some(Tensor::cat(&[out.slots, code], 2)?)
+                    let (slots, masks) = module.encode(&feats, init, &mut self.noise)?;
+                    let code = self.mask_encoder.forward(&masks)?;
+                    Some(Tensor::cat(&[slots, code], 2)?)
                 }
             }
         })

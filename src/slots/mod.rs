@@ -182,6 +182,25 @@ impl StormModule {
     /// `features` `(B, N, F)` frozen patch features; `init` the noun embeddings and mask; `rng`
     /// feeds the shared-Gaussian initialisation (unused by noun conditioning).
     pub fn forward(&self, features: &Tensor, init: &SlotInit, rng: &mut Rng) -> Result<SlotOutput> {
+        let (slots, attn_masks) = self.encode(features, init, rng)?;
+        let (reconstruction, decoder_masks) = self.decoder.forward(&slots)?;
+        Ok(SlotOutput {
+            slots,
+            attn_masks,
+            decoder_masks,
+            reconstruction,
+        })
+    }
+
+    /// Slots `(B, K, D)` and slot-attention masks `(B, K, N)` without the decoder: what a policy
+    /// consumes (the decoder, the module's most expensive part, serves only the stage-1 loss and
+    /// decoder masks). Draws from `rng` exactly as [`Self::forward`] does.
+    pub fn encode(
+        &self,
+        features: &Tensor,
+        init: &SlotInit,
+        rng: &mut Rng,
+    ) -> Result<(Tensor, Tensor)> {
         let (_, n, f) = features.dims3()?;
         if f != self.cfg.feature_dim || n != self.cfg.num_patches {
             candle_core::bail!(
@@ -193,14 +212,12 @@ impl StormModule {
         }
         let x = self.input_mlp.forward(features)?;
         let init_slots = self.conditioning.forward(init, self.cfg.num_slots, rng)?;
-        let (slots, attn_masks) = self.slot_attention.forward(&x, &init_slots)?;
-        let (reconstruction, decoder_masks) = self.decoder.forward(&slots)?;
-        Ok(SlotOutput {
-            slots,
-            attn_masks,
-            decoder_masks,
-            reconstruction,
-        })
+        self.slot_attention.forward(&x, &init_slots)
+    }
+
+    /// The decoder alone: (reconstruction `(B, N, F)`, decoder masks `(B, K, N)`) of `slots`.
+    pub fn decode(&self, slots: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.decoder.forward(slots)
     }
 
     /// The stage-1 objective for this output (paper Eq. 4). `l_sem` and `l_pen` use the

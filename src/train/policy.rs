@@ -582,15 +582,12 @@ impl Trainer {
                         &ids.iter().map(|&i| instr[i].clone()).collect::<Vec<_>>(),
                         0,
                     )?;
-                    let o = self.module.as_ref().expect("module").forward(
+                    let (sl, ma) = self.module.as_ref().expect("module").encode(
                         &feats.narrow(0, start, len)?,
                         &init,
                         &mut noise,
                     )?;
-                    out.push(
-                        self.slot_tokens(&o.slots.detach(), &o.attn_masks.detach())?
-                            .detach(),
-                    );
+                    out.push(self.slot_tokens(&sl.detach(), &ma.detach())?.detach());
                 }
                 Some(Tensor::cat(&out, 0)?)
             }
@@ -697,7 +694,7 @@ impl Trainer {
                 .expect("features")
                 .index_select(&ids, 0)?;
             let init = self.slot_init(&batch.frame_instructions, step)?;
-            let out = module.forward(&feats, &init, noise)?;
+            let (slots_all, masks_all) = module.encode(&feats, &init, noise)?;
             if self.vk.trains_module() && self.vk.detached() {
                 // Refinement on each window's current frame: the history frames are the same
                 // robot frames one to three steps earlier, and a separate forward of B frames
@@ -728,12 +725,20 @@ impl Trainer {
                     .as_ref()
                     .expect("dense clip")
                     .index_select(&ids, 0)?;
+                // The decoder on the same slots the policy reads, so both losses share them.
+                let (reconstruction, decoder_masks) = module.decode(&slots_all)?;
+                let out = crate::slots::SlotOutput {
+                    slots: slots_all.clone(),
+                    attn_masks: masks_all.clone(),
+                    decoder_masks,
+                    reconstruction,
+                };
                 refine = Some(module.losses(&out, &feats, &clip, &init, &self.loss_cfg)?);
             }
             let (slots, masks) = if self.vk.detached() {
-                (out.slots.detach(), out.attn_masks.detach())
+                (slots_all.detach(), masks_all.detach())
             } else {
-                (out.slots.clone(), out.attn_masks.clone())
+                (slots_all, masks_all)
             };
             let v = self.slot_tokens(&slots, &masks)?;
             let (_, k, c) = v.dims3()?;
