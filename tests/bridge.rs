@@ -225,7 +225,8 @@ fn errors_name_the_task_and_the_cause() {
         "{msg}"
     );
 
-    // An exception raised inside the Python env arrives with its traceback.
+    // An exception raised inside the Python env arrives as one line, its traceback kept aside
+    // (for --verbose).
     let bad_cam = RenderConfig::new(vec!["nosuchcam".into()], 64, 64, RenderPreset::Fast);
     let py = MetaWorld::new(&MetaWorldConfig::new("reach-v3", bad_cam))
         .err()
@@ -236,9 +237,11 @@ fn errors_name_the_task_and_the_cause() {
         msg.contains("ValueError") && msg.contains("nosuchcam") && msg.contains("corner2"),
         "{msg}"
     );
+    assert!(!msg.contains('\n'), "{msg}");
+    let tb = py.traceback().unwrap_or_default();
     assert!(
-        msg.contains("metaworld_env.py") && msg.contains("Traceback"),
-        "{msg}"
+        tb.contains("metaworld_env.py") && tb.contains("Traceback"),
+        "{tb}"
     );
     assert!(msg.contains("(task reach-v3)"), "{msg}");
 

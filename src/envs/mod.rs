@@ -77,13 +77,19 @@ pub trait Env {
 #[derive(Debug, thiserror::Error)]
 pub enum EnvError {
     #[error(
-        "no Python environment found (tried {}); run scripts/setup-python.sh, or pass --python-venv DIR / set STORM_VENV",
-        .tried.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+        "no Python venv found (looked at {}); run {setup}, or pass --python-venv DIR / set {env_var}",
+        .tried.join(", ")
     )]
-    NoVenv { tried: Vec<PathBuf> },
+    NoVenv {
+        /// Each place looked at, with what put it on the list.
+        tried: Vec<String>,
+        setup: &'static str,
+        env_var: &'static str,
+    },
     #[error("Python environment {path}: {reason}")]
     BadVenv { path: PathBuf, reason: String },
-    #[error("{context}{}: Python raised {message}\n{traceback}", task_suffix(.task))]
+    /// One line for the user; the traceback is kept for `--verbose` ([`EnvError::traceback`]).
+    #[error("{context}{}: {message}", task_suffix(.task))]
     Python {
         context: String,
         task: Option<String>,
@@ -114,6 +120,16 @@ pub enum EnvError {
     Config { path: PathBuf, message: String },
     #[error(transparent)]
     Episodes(#[from] crate::data::episodes::EpisodeError),
+}
+
+impl EnvError {
+    /// The Python traceback behind this error, if it came from Python and had one.
+    pub fn traceback(&self) -> Option<&str> {
+        match self {
+            EnvError::Python { traceback, .. } if !traceback.is_empty() => Some(traceback),
+            _ => None,
+        }
+    }
 }
 
 fn task_suffix(task: &Option<String>) -> String {

@@ -4,8 +4,10 @@
 //! 1. `MUJOCO_GL` (default `egl`) and the matching `PYOPENGL_PLATFORM` go into the process
 //!    environment *before* Python starts: mujoco reads them at import time, and a headless
 //!    machine has no display for the default GLFW backend.
-//! 2. The venv is chosen: `--python-venv`, else `STORM_VENV`, else `./.venv`; it must have been
-//!    made from the same Python minor version that pyo3 links (recorded by build.rs).
+//! 2. The venv is chosen ([`resolve`]): `--python-venv`, else `$STORM_VENV` (LIBERO:
+//!    `$STORM_LIBERO_VENV`), else `.venv` (`.venv-libero`) in the current directory, then in the
+//!    binary's repository; it must have been made from the same Python minor version that pyo3
+//!    links (recorded by build.rs).
 //! 3. Its site-packages go to the front of `sys.path` through `site.addsitedir` (so `.pth` files
 //!    work) and the base interpreter's own site-packages are dropped, so nothing installed
 //!    globally can shadow the pinned versions.
@@ -13,7 +15,8 @@
 //!    (`python/storm_envs/*.py`); `STORM_PYTHON_SRC=DIR` imports it from `DIR` instead, for
 //!    editing the Python side without rebuilding.
 //!
-//! Every Python exception becomes [`EnvError::Python`] with the formatted traceback.
+//! Every Python exception becomes [`EnvError::Python`]: one line for the user (a missing package
+//! names the setup script that installs it) and the formatted traceback for `--verbose`.
 
 use std::ffi::CString;
 use std::path::{Path, PathBuf};
@@ -73,25 +76,101 @@ pub struct Runtime {
 
 static RUNTIME: OnceLock<Result<Runtime, String>> = OnceLock::new();
 
-/// The venv to use: `explicit` (the `--python-venv` flag), else `$STORM_VENV`, else `./.venv`.
-pub fn resolve_venv(explicit: Option<&Path>) -> Result<PathBuf, EnvError> {
-    let mut tried = Vec::new();
-    let candidates: Vec<PathBuf> = match explicit {
-        // An explicit choice is never silently replaced by another one.
-        Some(p) => vec![p.to_path_buf()],
-        None => std::env::var_os("STORM_VENV")
-            .map(PathBuf::from)
-            .into_iter()
-            .chain(std::iter::once(PathBuf::from(".venv")))
-            .collect(),
-    };
-    for c in candidates {
-        if c.join("pyvenv.cfg").is_file() {
-            return Ok(c);
+/// Which of the project's venvs a command runs in: the simulators' (`scripts/setup-python.sh`)
+/// or LIBERO's own (`scripts/setup-libero.sh`; robosuite 1.4 cannot share a venv with MetaWorld).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Venv {
+    Main,
+    Libero,
+}
+
+impl Venv {
+    /// The folder name inside the repository.
+    pub fn dir_name(self) -> &'static str {
+        match self {
+            Venv::Main => ".venv",
+            Venv::Libero => ".venv-libero",
         }
-        tried.push(c);
     }
-    Err(EnvError::NoVenv { tried })
+    /// The variable that names it explicitly.
+    pub fn env_var(self) -> &'static str {
+        match self {
+            Venv::Main => "STORM_VENV",
+            Venv::Libero => "STORM_LIBERO_VENV",
+        }
+    }
+    /// The script that makes it.
+    pub fn setup(self) -> &'static str {
+        match self {
+            Venv::Main => "scripts/setup-python.sh",
+            Venv::Libero => "scripts/setup-libero.sh",
+        }
+    }
+}
+
+/// Where to look for `which`, in order, each with what put it there. An explicit choice (the
+/// `--python-venv` flag, else the venv's variable) is the only candidate: it is never silently
+/// replaced by another one. Otherwise: `./<name>`, then `<name>` in the repository the running
+/// binary sits in (`REPO/target/*/storm`), then in the repository it was built from, so a
+/// command works from any directory.
+pub fn venv_candidates(
+    explicit: Option<&Path>,
+    which: Venv,
+    env_value: Option<std::ffi::OsString>,
+    exe: Option<&Path>,
+) -> Vec<(PathBuf, String)> {
+    if let Some(p) = explicit {
+        return vec![(p.to_path_buf(), "--python-venv".into())];
+    }
+    if let Some(v) = env_value.filter(|v| !v.is_empty()) {
+        return vec![(PathBuf::from(v), format!("${}", which.env_var()))];
+    }
+    let name = which.dir_name();
+    let mut out = vec![(PathBuf::from(name), "the current directory".to_string())];
+    let exe_repo = exe.and_then(|e| {
+        e.ancestors()
+            .skip(1)
+            .find(|d| d.join("Cargo.toml").is_file() && d.join("python/storm_envs").is_dir())
+            .map(Path::to_path_buf)
+    });
+    if let Some(repo) = exe_repo {
+        out.push((repo.join(name), "the binary's repository".into()));
+    }
+    let built = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(name);
+    if !out.iter().any(|(p, _)| same_path(p, &built)) {
+        out.push((built, "the repository it was built from".into()));
+    }
+    out
+}
+
+/// The main venv: `explicit` (the `--python-venv` flag), else `$STORM_VENV`, else the first of
+/// `./.venv` and the repository's `.venv` that exists.
+pub fn resolve_venv(explicit: Option<&Path>) -> Result<PathBuf, EnvError> {
+    resolve(explicit, Venv::Main)
+}
+
+/// `which` venv, found as [`venv_candidates`] says; the error lists every place looked at.
+pub fn resolve(explicit: Option<&Path>, which: Venv) -> Result<PathBuf, EnvError> {
+    let exe = std::env::current_exe().ok();
+    let candidates = venv_candidates(
+        explicit,
+        which,
+        std::env::var_os(which.env_var()),
+        exe.as_deref(),
+    );
+    for (c, _) in &candidates {
+        if c.join("pyvenv.cfg").is_file() {
+            return Ok(c.clone());
+        }
+    }
+    Err(EnvError::NoVenv {
+        tried: candidates
+            .iter()
+            .map(|(p, why)| format!("{} ({why})", p.display()))
+            .collect(),
+        setup: which.setup(),
+        env_var: which.env_var(),
+    })
 }
 
 /// Check that `venv` is a venv of the linked Python version; return its site-packages.
@@ -127,7 +206,12 @@ pub fn venv_site_packages(venv: &Path) -> Result<PathBuf, EnvError> {
 /// Start the interpreter on `venv` (see the module doc). Idempotent; the first call decides the
 /// venv for the whole process, and a later call naming another venv is an error.
 pub fn start(explicit_venv: Option<&Path>) -> Result<&'static Runtime, EnvError> {
-    let wanted = resolve_venv(explicit_venv)?;
+    start_in(explicit_venv, Venv::Main)
+}
+
+/// [`start`] on `which` of the project's venvs when none is named explicitly.
+pub fn start_in(explicit_venv: Option<&Path>, which: Venv) -> Result<&'static Runtime, EnvError> {
+    let wanted = resolve(explicit_venv, which)?;
     let wanted = wanted.canonicalize().unwrap_or(wanted);
     let site = venv_site_packages(&wanted)?;
     let result = RUNTIME.get_or_init(|| init(&wanted, &site).map_err(|e| e.to_string()));
@@ -276,11 +360,51 @@ pub fn py_error(py: Python<'_>, err: PyErr, context: &str, task: Option<&str>) -
         .and_then(|lines| lines.extract::<Vec<String>>())
         .map(|lines| lines.concat())
         .unwrap_or_else(|_| "(no traceback)".into());
+    // One line: Python's own message may span several.
+    let message = message.split_whitespace().collect::<Vec<_>>().join(" ");
+    let message = match (kind.as_str(), missing_module(&err, py)) {
+        (_, Some(module)) => missing_module_hint(&module),
+        ("FileNotFoundError", _) => format!("no such file: {message}"),
+        _ => format!("Python raised {kind}: {message}"),
+    };
     EnvError::Python {
         context: context.to_string(),
         task: task.map(str::to_string),
-        message: format!("{kind}: {message}"),
+        message,
         traceback: traceback.trim_end().to_string(),
+    }
+}
+
+/// The top-level package a `ModuleNotFoundError` names (`libero.libero` → `libero`).
+fn missing_module(err: &PyErr, py: Python<'_>) -> Option<String> {
+    if !err.is_instance_of::<pyo3::exceptions::PyModuleNotFoundError>(py) {
+        return None;
+    }
+    let name: String = err.value(py).getattr("name").ok()?.extract().ok()?;
+    Some(name.split('.').next().unwrap_or(&name).to_string())
+}
+
+/// A missing package is a setup step not done: say which venv and which script provide it.
+fn missing_module_hint(module: &str) -> String {
+    let venv = runtime()
+        .map(|r| r.venv.display().to_string())
+        .unwrap_or_else(|| "the venv".into());
+    let which = match module {
+        "libero" | "robosuite" | "bddl" | "robomimic" => Venv::Libero,
+        _ => Venv::Main,
+    };
+    match which {
+        Venv::Libero => format!(
+            "Python package `{module}` is not installed in {venv}: LIBERO runs in its own venv \
+             (bash {} makes {}; it is found there, or pass --python-venv DIR)",
+            which.setup(),
+            which.dir_name()
+        ),
+        Venv::Main => format!(
+            "Python package `{module}` is not installed in {venv}: run bash {} (or pass \
+             --python-venv DIR)",
+            which.setup()
+        ),
     }
 }
 
