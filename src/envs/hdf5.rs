@@ -7,8 +7,16 @@
 //! in robosuite's "opengl" image convention, LIBERO's, as the live env does; copied for
 //! "opencv" files); `observation.state` = `ee_pos ‖ ee_ori ‖ gripper_states` (8-d, LeRobot's
 //! LIBERO state); `observation.environment_state` = every other low-dim `obs/*` key, sorted by name;
-//! `observation.sim_state` = `states`; `action` = `actions`; `next.reward` = `rewards`;
-//! `next.success` = `dones`; the instruction is `problem_info["language_instruction"]`.
+//! `observation.sim_state` = the `states` row of the frame (LIBERO's create_dataset.py records
+//! frame k after action k, in `states[k+1]`, so rows are shifted and the last is NaN: the file
+//! lacks it; robomimic's own files render frame k from `states[k]`); `action` = `actions`;
+//! `next.reward` = `rewards`; `next.success` = latched `rewards > 0` ([`SUCCESS_FROM`]; `dones`
+//! also ends unsolved demos); the instruction is `problem_info["language_instruction"]`; the task
+//! is the BDDL file's stem (`bddl_file_name`), else the instruction, else the env name.
+//!
+//! robomimic's own layout (`obs/agentview_image`, `obs/robot0_eye_in_hand_image`,
+//! `obs/robot0_eef_{pos,quat}`, `obs/robot0_gripper_qpos`) maps to the same names, the quaternion
+//! turned into LIBERO's axis-angle.
 
 use std::path::Path;
 
@@ -26,7 +34,8 @@ pub const LIBERO_FPS: f32 = 20.0;
 
 #[derive(Debug, Clone)]
 pub struct ImportOptions {
-    /// Task name for the episodes (default: the file name without `_demo.hdf5`).
+    /// Task name for the episodes (default: what the file says, see the module doc; the file
+    /// name without `_demo.hdf5` when it says nothing).
     pub task: Option<String>,
     /// Turn frames upright according to the file's `macros_image_convention` (robosuite's
     /// "opengl" frames are stored bottom row first); false copies them as stored.
@@ -52,28 +61,59 @@ pub struct ImportReport {
 }
 
 /// Import every `data/demo_<i>` of `file` into the dataset at `out` (created or extended; its
-/// settings must match). Needs [`super::python::start`] first.
+/// settings must match). Needs [`super::python::start`] first. Every demo is checked before the
+/// first episode is written, and a failure part-way removes what this import wrote, so `out` is
+/// left as it was.
 pub fn import_robomimic(
     file: &Path,
     out: &Path,
     opts: &ImportOptions,
 ) -> Result<ImportReport, EnvError> {
+    if !file.is_file() {
+        return Err(EnvError::Config {
+            path: file.to_path_buf(),
+            message: "no such file (expected a LIBERO / robomimic .hdf5 demonstration file)".into(),
+        });
+    }
+    let out_existed = out.exists();
+    let info_existed = out.join("meta/info.json").exists();
+    let mut written = Vec::new();
+    let result = import_into(file, out, opts, &mut written);
+    if result.is_err() {
+        // Nothing half-written: the episodes of this import go, and so does a dataset folder it
+        // created.
+        if !out_existed {
+            let _ = std::fs::remove_dir_all(out);
+        } else {
+            for p in &written {
+                let _ = std::fs::remove_file(p);
+            }
+            if !info_existed {
+                let _ = std::fs::remove_file(out.join("meta/info.json"));
+            }
+        }
+    }
+    result
+}
+
+fn import_into(
+    file: &Path,
+    out: &Path,
+    opts: &ImportOptions,
+    written: &mut Vec<std::path::PathBuf>,
+) -> Result<ImportReport, EnvError> {
     let stem = file
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_default();
-    let task = opts
-        .task
-        .clone()
-        .unwrap_or_else(|| stem.trim_end_matches("_demo").to_string());
     let ctx = format!("reading {}", file.display());
     with_gil(|py| {
-        let err = |e: PyErr| py_error(py, e, &ctx, Some(&task));
+        let err = |e: PyErr| py_error(py, e, &ctx, None);
         let module = import(py, "storm_envs.hdf5_io")?;
         let f = module
             .getattr("RobomimicFile")
             .and_then(|c| c.call1((file.to_string_lossy().as_ref(),)))
-            .map_err(err)?;
+            .map_err(|e| file_error(py, e, file, &ctx))?;
         let info = f.call_method0("info").map_err(err)?;
         let info = info.cast::<PyDict>().map_err(|e| err(e.into()))?;
         let item = |k: &str| {
@@ -84,6 +124,17 @@ pub fn import_robomimic(
         let demos: Vec<String> = item("demos")?.extract::<Vec<String>>().map_err(&err)?;
         let cameras: Vec<String> = item("cameras")?.extract::<Vec<String>>().map_err(&err)?;
         let instruction: String = item("instruction")?.extract::<String>().map_err(&err)?;
+        let layout: String = item("layout")?.extract::<String>().map_err(&err)?;
+        let file_task: String = item("task")?.extract::<String>().map_err(&err)?;
+        // --task, else what the file says (BDDL name, instruction, env), else the file name.
+        let task = opts.task.clone().unwrap_or_else(|| {
+            if file_task.is_empty() {
+                stem.trim_end_matches("_demo").to_string()
+            } else {
+                file_task.clone()
+            }
+        });
+        let err = |e: PyErr| py_error(py, e, &ctx, Some(&task));
         let convention: String = item("image_convention")?
             .extract::<String>()
             .map_err(&err)?;
@@ -122,7 +173,7 @@ pub fn import_robomimic(
             let rewards: PyReadonlyArray1<f64> = get("rewards")?
                 .extract::<PyReadonlyArray1<f64>>()
                 .map_err(&err)?;
-            let dones: PyReadonlyArray1<f64> = get("dones")?
+            let success: PyReadonlyArray1<f64> = get("success")?
                 .extract::<PyReadonlyArray1<f64>>()
                 .map_err(&err)?;
             let (proprio, state, sim, actions) = (
@@ -131,14 +182,14 @@ pub fn import_robomimic(
                 sim.as_array(),
                 actions.as_array(),
             );
-            let (rewards, dones) = (rewards.as_array(), dones.as_array());
+            let (rewards, success) = (rewards.as_array(), success.as_array());
             let t = actions.nrows();
             let bad_len = [
                 proprio.nrows(),
                 state.nrows(),
                 sim.nrows(),
                 rewards.len(),
-                dones.len(),
+                success.len(),
             ]
             .into_iter()
             .chain(images.iter().map(|i| i.shape()[0]))
@@ -157,6 +208,7 @@ pub fn import_robomimic(
             if writer.is_none() {
                 let render = serde_json::json!({
                     "source": "robomimic-hdf5",
+                    "layout": layout,
                     "orientation": orientation,
                     "env_name": item("env_name")?.extract::<String>().map_err(&err)?,
                 });
@@ -211,7 +263,7 @@ pub fn import_robomimic(
                     sim_state: sim.row(step).to_vec(),
                 };
                 let action: Vec<f32> = actions.row(step).to_vec();
-                buffer.push(&frame, &action, rewards[step] as f32, dones[step] != 0.0)?;
+                buffer.push(&frame, &action, rewards[step] as f32, success[step] != 0.0)?;
             }
             let meta = EpisodeMeta {
                 task: task.clone(),
@@ -220,15 +272,22 @@ pub fn import_robomimic(
                 seed: 0,
                 failed_seeds: vec![],
                 shift: "none".into(),
-                shift_params: serde_json::json!({ "source_file": file.display().to_string(), "demo": name }),
+                shift_params: serde_json::json!({
+                    "source_file": file.display().to_string(),
+                    "demo": name,
+                    "layout": layout,
+                    "success_from": SUCCESS_FROM,
+                }),
                 length: 0,
                 success_step: None,
                 policy: "human teleoperation (robomimic HDF5)".into(),
             };
-            writer
-                .as_ref()
-                .expect("writer made above")
-                .write(&buffer, meta)?;
+            let w = writer.as_ref().expect("writer made above");
+            let path = w.episode_path(&task, slot);
+            if !path.exists() {
+                written.push(path);
+            }
+            w.write(&buffer, meta)?;
             frames += t;
         }
         let _ = f.call_method0("close");
@@ -242,4 +301,32 @@ pub fn import_robomimic(
             frames,
         })
     })
+}
+
+/// How `next.success` is derived, recorded in every imported episode: the files carry no
+/// success flag of their own, and `dones` is 1 at the end of every demo, solved or not.
+pub const SUCCESS_FROM: &str =
+    "rewards: solved from the first step with a positive reward on (LIBERO's create_dataset.py \
+     sets the last reward of every kept demo to 1: its demos are assumed successful)";
+
+/// A file the reader refuses (`hdf5_io.ImportError_`, h5py's OSError) is one line naming it;
+/// anything else is a Python error with its traceback.
+fn file_error(py: Python<'_>, e: PyErr, file: &Path, ctx: &str) -> EnvError {
+    let is_refusal = e
+        .get_type(py)
+        .name()
+        .map(|n| n.to_string() == "ImportError_")
+        .unwrap_or(false);
+    if is_refusal {
+        let message = e.value(py).to_string();
+        let prefix = format!("{}: ", file.display());
+        return EnvError::Config {
+            path: file.to_path_buf(),
+            message: message
+                .strip_prefix(&prefix)
+                .unwrap_or(&message)
+                .to_string(),
+        };
+    }
+    py_error(py, e, ctx, None)
 }
