@@ -12,7 +12,7 @@
 //!
 //! | tensor | dtype | shape |
 //! |---|---|---|
-//! | `observation.images.<camera>` | u8 | (T, H, W, 3), upright RGB |
+//! | `observation.images.<camera>` | u8 | (T, H, W, 3), upright RGB (stored compressed, below) |
 //! | `observation.state` | f32 | (T, P) proprioception (MetaWorld: hand xyz + gripper) |
 //! | `observation.environment_state` | f64 | (T, S) the simulator's full observation (MetaWorld: 39-d) |
 //! | `observation.sim_state` | f64 | (T, Q) physics state for exact replay (qpos, qvel, mocap pos/quat) |
@@ -26,6 +26,12 @@
 //! instruction, seed, shift and its drawn parameters), so every file describes itself and the
 //! index can always be rebuilt by reading headers only. Files are written atomically: a crash
 //! leaves either the whole episode or nothing.
+//!
+//! Format v2 stores every u8 frame tensor `X` losslessly as one PNG per frame ([`super::frames`]):
+//! `X.png` (u8, the streams back to back) and `X.png_offsets` (i64, T + 1), with `X`'s shape in
+//! `__metadata__["storm.frames"]` (`{"X": [T, H, W, 3]}`); [`EpisodeStore::load`] decodes them, so
+//! readers see `X` as in v1. Rendered frames shrink several-fold (README, "Costs"). v1 files
+//! (raw frames) still read, and a v1 dataset that is extended stays v1.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Read;
@@ -37,7 +43,10 @@ use serde::{Deserialize, Serialize};
 use crate::util::fs::atomic_write;
 
 pub const FORMAT: &str = "storm-episodes";
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: frames PNG-compressed (module doc); 1: raw frames.
+pub const FORMAT_VERSION: u32 = 2;
+/// The header key naming the compressed frame tensors and their shapes.
+const FRAMES_KEY: &str = "storm.frames";
 
 /// One camera image, upright RGB, row-major `(height, width, 3)`.
 #[derive(Debug, Clone, PartialEq)]
@@ -82,6 +91,11 @@ pub enum EpisodeError {
     Tensor {
         path: PathBuf,
         source: candle_core::Error,
+    },
+    #[error("{path}: {source}")]
+    Frames {
+        path: PathBuf,
+        source: super::frames::FramesError,
     },
 }
 
@@ -311,6 +325,79 @@ fn le_bytes<T: Copy, const N: usize>(v: &[T], to: impl Fn(T) -> [u8; N]) -> Vec<
     v.iter().flat_map(|&x| to(x)).collect()
 }
 
+/// Add u8 frames `name` of `shape` as `name.png` + `name.png_offsets` (module doc). Any per-frame
+/// u8 tensor can go this way; its name and shape go into the header's `storm.frames` map, which
+/// is all [`EpisodeStore::load`] needs to restore it.
+fn push_frames(
+    tensors: &mut Vec<(String, Raw<'_>)>,
+    name: &str,
+    data: &[u8],
+    shape: &[usize],
+) -> Result<(), super::frames::FramesError> {
+    let enc = super::frames::encode(data, shape)?;
+    tensors.push((
+        format!("{name}.png"),
+        Raw {
+            dtype: safetensors::Dtype::U8,
+            shape: vec![enc.bytes.len()],
+            data: enc.bytes.into(),
+        },
+    ));
+    tensors.push((
+        format!("{name}.png_offsets"),
+        Raw {
+            dtype: safetensors::Dtype::I64,
+            shape: vec![enc.offsets.len()],
+            data: le_bytes(&enc.offsets, i64::to_le_bytes).into(),
+        },
+    ));
+    Ok(())
+}
+
+/// Decode every tensor the header's `storm.frames` map names back into `tensors` (module doc).
+fn restore_frames(
+    path: &Path,
+    bytes: &[u8],
+    tensors: &mut HashMap<String, Tensor>,
+) -> Result<(), EpisodeError> {
+    let fmt = |message: String| EpisodeError::Format {
+        path: path.into(),
+        message,
+    };
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| fmt(format!("safetensors header: {e}")))?;
+    let Some(map) = header.metadata().as_ref().and_then(|m| m.get(FRAMES_KEY)) else {
+        return Ok(());
+    };
+    let shapes: BTreeMap<String, Vec<usize>> =
+        serde_json::from_str(map).map_err(|e| fmt(format!("{FRAMES_KEY}: {e}")))?;
+    let tensor_err = |source| EpisodeError::Tensor {
+        path: path.into(),
+        source,
+    };
+    for (name, shape) in shapes {
+        let (Some(png), Some(offsets)) = (
+            tensors.remove(&format!("{name}.png")),
+            tensors.remove(&format!("{name}.png_offsets")),
+        ) else {
+            return Err(fmt(format!(
+                "{FRAMES_KEY} lists `{name}` but its PNG tensors are missing"
+            )));
+        };
+        let png: Vec<u8> = png.to_vec1().map_err(tensor_err)?;
+        let offsets: Vec<i64> = offsets.to_vec1().map_err(tensor_err)?;
+        let data = super::frames::decode(&png, &offsets, &shape).map_err(|source| {
+            EpisodeError::Frames {
+                path: path.into(),
+                source,
+            }
+        })?;
+        let t = Tensor::from_vec(data, shape, &Device::Cpu).map_err(tensor_err)?;
+        tensors.insert(name, t);
+    }
+    Ok(())
+}
+
 /// Writes episodes into a dataset folder; see the module doc for the layout.
 pub struct EpisodeWriter {
     root: PathBuf,
@@ -320,10 +407,21 @@ pub struct EpisodeWriter {
 impl EpisodeWriter {
     /// Create the dataset, or reopen it to add episodes (resume). Reopening checks that `info`
     /// equals the stored one: one render recipe, one shift, one camera set per dataset.
-    pub fn create_or_open(root: &Path, info: DatasetInfo) -> Result<Self, EpisodeError> {
+    pub fn create_or_open(root: &Path, mut info: DatasetInfo) -> Result<Self, EpisodeError> {
         let path = root.join("meta/info.json");
         if path.exists() {
             let existing: DatasetInfo = read_json(&path)?;
+            if existing.format_version > FORMAT_VERSION {
+                return Err(EpisodeError::Format {
+                    path,
+                    message: format!(
+                        "format v{}, written by a newer storm (this one writes v{FORMAT_VERSION})",
+                        existing.format_version
+                    ),
+                });
+            }
+            // An older dataset is extended in its own format: one dataset, one layout.
+            info.format_version = existing.format_version;
             for (field, a, b) in [
                 ("env", json(&existing.env), json(&info.env)),
                 ("render config", json(&existing.render), json(&info.render)),
@@ -398,16 +496,29 @@ impl EpisodeWriter {
         let timestamp: Vec<f32> = (0..t).map(|i| i as f32 / fps).collect();
         use safetensors::Dtype;
         let mut tensors: Vec<(String, Raw)> = Vec::new();
+        let mut compressed: BTreeMap<String, Vec<usize>> = BTreeMap::new();
         let (h, w) = buffer.image_hw.unwrap_or((0, 0));
         for (cam, data) in buffer.cameras.iter().zip(&buffer.images) {
-            tensors.push((
-                format!("observation.images.{cam}"),
-                Raw {
-                    dtype: Dtype::U8,
-                    shape: vec![t, h, w, 3],
-                    data: data.as_slice().into(),
-                },
-            ));
+            let name = format!("observation.images.{cam}");
+            let shape = vec![t, h, w, 3];
+            if self.info.format_version >= 2 {
+                push_frames(&mut tensors, &name, data, &shape).map_err(|source| {
+                    EpisodeError::Frames {
+                        path: path.clone(),
+                        source,
+                    }
+                })?;
+                compressed.insert(name, shape);
+            } else {
+                tensors.push((
+                    name,
+                    Raw {
+                        dtype: Dtype::U8,
+                        shape,
+                        data: data.as_slice().into(),
+                    },
+                ));
+            }
         }
         let mut add = |name: &str, dtype, shape: Vec<usize>, data: Vec<u8>| {
             tensors.push((
@@ -462,10 +573,13 @@ impl EpisodeWriter {
             vec![t],
             le_bytes(&timestamp, f32::to_le_bytes),
         );
-        let header = HashMap::from([(
+        let mut header = HashMap::from([(
             "storm".to_string(),
             serde_json::to_string(&meta).expect("meta serialises"),
         )]);
+        if !compressed.is_empty() {
+            header.insert(FRAMES_KEY.to_string(), json(&compressed));
+        }
         let bytes = safetensors::tensor::serialize(tensors, Some(header)).map_err(|e| {
             EpisodeError::Format {
                 path: path.clone(),
@@ -728,12 +842,18 @@ impl EpisodeStore {
             message: format!("episode {i} of {}", self.entries.len()),
         })?;
         let path = self.root.join(&e.file);
-        let tensors = candle_core::safetensors::load(&path, &Device::Cpu).map_err(|source| {
-            EpisodeError::Tensor {
-                path: path.clone(),
-                source,
-            }
+        let bytes = std::fs::read(&path).map_err(|source| EpisodeError::Io {
+            path: path.clone(),
+            source,
         })?;
+        let mut tensors =
+            candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|source| {
+                EpisodeError::Tensor {
+                    path: path.clone(),
+                    source,
+                }
+            })?;
+        restore_frames(&path, &bytes, &mut tensors)?;
         Ok(Episode {
             meta: e.meta.clone(),
             tensors,
@@ -890,6 +1010,90 @@ mod tests {
             .to_string();
         assert!(e.contains("shift"), "{e}");
         assert!(summarize(&root).unwrap().contains("| t | 1 | 3.0 (3-3)"));
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// A smooth 32×48 frame per step, as a render is: what PNG compresses.
+    fn rendered(t: usize) -> Frame {
+        let (h, w) = (32, 48);
+        let rgb = (0..h * w * 3)
+            .map(|i| ((i / 3 % w) * 2 + (i / 3 / w) + t + (i % 3) * 40) as u8)
+            .collect();
+        Frame {
+            images: vec![Image {
+                camera: "cam".into(),
+                height: h,
+                width: w,
+                rgb,
+            }],
+            ..frame(t)
+        }
+    }
+
+    #[test]
+    fn frames_are_stored_compressed_and_v1_datasets_still_read_and_grow_as_v1() {
+        let root = std::env::temp_dir().join(format!("storm-episodes-v2-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let mut info = info();
+        info.features.insert(
+            "observation.images.cam".into(),
+            Feature {
+                dtype: "image".into(),
+                shape: vec![32, 48, 3],
+                names: vec!["height".into(), "width".into(), "channel".into()],
+            },
+        );
+        let mut b = EpisodeBuffer::new();
+        let frames: Vec<Frame> = (0..20).map(rendered).collect();
+        for f in &frames {
+            b.push(f, &[0.0; 4], 0.0, false).unwrap();
+        }
+        let raw_bytes: usize = frames.iter().map(|f| f.images[0].rgb.len()).sum();
+        for version in [2, 1] {
+            let dir = root.join(format!("v{version}"));
+            let mut i = info.clone();
+            i.format_version = version;
+            let w = EpisodeWriter::create_or_open(&dir, i).unwrap();
+            let path = w.write(&b, meta(0)).unwrap();
+            let size = std::fs::metadata(&path).unwrap().len() as usize;
+            if version == 2 {
+                assert!(
+                    size < raw_bytes / 2,
+                    "{size} bytes for {raw_bytes} of frames"
+                );
+            } else {
+                assert!(size > raw_bytes, "{size}");
+            }
+            // Reopened with today's info, an old dataset keeps its format.
+            let again = EpisodeWriter::create_or_open(&dir, info.clone()).unwrap();
+            again.write(&b, meta(1)).unwrap();
+            again.write_index().unwrap();
+            let stored: DatasetInfo = read_json(&dir.join("meta/info.json")).unwrap();
+            assert_eq!(stored.format_version, version);
+            let s = EpisodeStore::open(&dir).unwrap();
+            for e in 0..2 {
+                let ep = s.load(e).unwrap();
+                let imgs = ep.images("cam").unwrap();
+                assert_eq!(imgs.dims(), &[20, 32, 48, 3]);
+                let got: Vec<u8> = imgs.flatten_all().unwrap().to_vec1().unwrap();
+                let want: Vec<u8> = frames
+                    .iter()
+                    .flat_map(|f| f.images[0].rgb.clone())
+                    .collect();
+                assert_eq!(got, want, "v{version} episode {e}");
+                assert!(!ep.tensors.contains_key("observation.images.cam.png"));
+            }
+        }
+        // A dataset from a newer storm is refused, not misread.
+        let mut newer = info.clone();
+        newer.format_version = FORMAT_VERSION + 1;
+        let dir = root.join("newer");
+        write_json(&dir.join("meta/info.json"), &newer).unwrap();
+        let e = EpisodeWriter::create_or_open(&dir, info.clone())
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(e.contains("newer storm"), "{e}");
         std::fs::remove_dir_all(&root).unwrap();
     }
 }
