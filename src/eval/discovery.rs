@@ -272,25 +272,49 @@ const PALETTE: [[u8; 3]; 12] = [
     [170, 110, 40],
 ];
 
-/// The image (short-side resize + centre crop to `size`) beside the same image with each pixel
-/// tinted by its argmax slot.
+/// What an overlay's legend says about each slot: the noun it was conditioned on (`None`: a free
+/// slot) and the GT instance it is bound to.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SlotLegend {
+    pub nouns: Vec<Option<String>>,
+    pub bound: Vec<Option<usize>>,
+}
+
+/// The legend of image `index` of a discovery run: the selection [`conditioning`] makes for it
+/// (the same seeded stream, so the nouns shown are the ones the slots got).
+pub fn slot_legend(rec: &ImageRecord, k: usize, cfg: &DiscoveryConfig, index: usize) -> SlotLegend {
+    let mut rng = noun_rng(cfg.seed, index as u64);
+    let sel = select_nouns(&rec.names, if cfg.condition { k } else { 0 }, &mut rng);
+    SlotLegend {
+        nouns: (0..k).map(|j| sel.names.get(j).cloned()).collect(),
+        bound: (0..k).map(|j| sel.instances.get(j).copied()).collect(),
+    }
+}
+
+/// Three panels of `size`² — the image (short-side resize + centre crop), its GT instances, the
+/// argmax slot of each pixel — with titles above and a legend below: one line per slot with its
+/// colour and noun. A GT instance takes the colour of the slot bound to it, so a conditioned
+/// slot and its object match; unbound instances are grey.
+#[allow(clippy::too_many_arguments)]
 pub fn overlay(
     image: &RgbImage,
+    gt: &[Mask],
+    legend: &SlotLegend,
     masks: &[f32],
     k: usize,
     grid: (usize, usize),
     size: usize,
     device: &Device,
 ) -> Result<RgbImage> {
+    use crate::util::font::{draw_text, GLYPH_H};
     let (rh, rw) = short_side(image.height, image.width, size);
     let x = Tensor::from_slice(&image.data, (image.height, image.width, 3), device)?
         .to_dtype(DType::F32)?
         .permute((2, 0, 1))?
         .contiguous()?;
     let x = interp::resize(&x, rh, rw, Filter::BicubicAntialias)?;
-    let x = x
-        .narrow(1, (rh - size) / 2, size)?
-        .narrow(2, (rw - size) / 2, size)?;
+    let (oy, ox) = ((rh - size) / 2, (rw - size) / 2);
+    let x = x.narrow(1, oy, size)?.narrow(2, ox, size)?;
     let px: Vec<f32> = x
         .clamp(0f32, 255f32)?
         .permute((1, 2, 0))?
@@ -298,21 +322,77 @@ pub fn overlay(
         .to_vec1()?;
     let mut labels = vec![0u16; size * size];
     Upsampler::new().argmax(masks, k, grid, (size, size), &mut labels);
-    let mut data = vec![0u8; size * 2 * size * 3];
+    // GT instance of each output pixel: nearest source pixel of the same resize + crop; the
+    // last mask wins overlaps.
+    let gt_colour = |i: usize| {
+        legend
+            .bound
+            .iter()
+            .position(|b| *b == Some(i))
+            .map_or([150, 150, 150], |j| PALETTE[j % PALETTE.len()])
+    };
+    let gt_at = |y: usize, xq: usize| -> Option<usize> {
+        let sy = ((y + oy) * image.height / rh).min(image.height - 1);
+        let sx = ((xq + ox) * image.width / rw).min(image.width - 1);
+        gt.iter().rposition(|m| {
+            (m.height, m.width) == (image.height, image.width) && m.data[sy * m.width + sx] != 0
+        })
+    };
+    let (title_h, line_h) = (GLYPH_H + 4, GLYPH_H + 3);
+    let width = 3 * size;
+    let height = title_h + size + 2 + k * line_h + 2;
+    let mut data = vec![255u8; width * height * 3];
+    let put = |data: &mut [u8], x: usize, y: usize, c: [f32; 3]| {
+        for ch in 0..3 {
+            data[(y * width + x) * 3 + ch] = c[ch].clamp(0.0, 255.0) as u8;
+        }
+    };
     for y in 0..size {
         for xq in 0..size {
             let p = y * size + xq;
-            let col = PALETTE[labels[p] as usize % PALETTE.len()];
-            for c in 0..3 {
-                let v = px[p * 3 + c];
-                data[(y * 2 * size + xq) * 3 + c] = v as u8;
-                data[(y * 2 * size + size + xq) * 3 + c] = (0.5 * v + 0.5 * col[c] as f32) as u8;
-            }
+            let v = [px[p * 3], px[p * 3 + 1], px[p * 3 + 2]];
+            let mix = |col: [u8; 3]| [0, 1, 2].map(|c| 0.5 * v[c] + 0.5 * col[c] as f32);
+            let row = title_h + y;
+            put(&mut data, xq, row, v);
+            let g = match gt_at(y, xq) {
+                // Mostly colour: a half blend of, say, a purple object and a green slot colour
+                // reads as grey.
+                Some(i) => {
+                    let col = gt_colour(i);
+                    [0, 1, 2].map(|c| 0.25 * v[c] + 0.75 * col[c] as f32)
+                }
+                None => [0, 1, 2].map(|c| 0.35 * v[c]),
+            };
+            put(&mut data, size + xq, row, g);
+            put(
+                &mut data,
+                2 * size + xq,
+                row,
+                mix(PALETTE[labels[p] as usize % PALETTE.len()]),
+            );
         }
     }
+    let dims = (width, height);
+    for (i, title) in ["IMAGE", "GROUND TRUTH", "SLOTS"].iter().enumerate() {
+        draw_text(&mut data, dims, (i * size + 2, 2), title, [0, 0, 0]);
+    }
+    for j in 0..k {
+        let y = title_h + size + 2 + j * line_h;
+        let col = PALETTE[j % PALETTE.len()];
+        for dy in 0..GLYPH_H {
+            for dx in 0..GLYPH_H {
+                put(&mut data, 2 + dx, y + dy, col.map(f32::from));
+            }
+        }
+        let text = match legend.nouns.get(j).cloned().flatten() {
+            Some(noun) => format!("SLOT {j}: {noun}"),
+            None => format!("SLOT {j}: FREE"),
+        };
+        draw_text(&mut data, dims, (GLYPH_H + 6, y), &text, [0, 0, 0]);
+    }
     Ok(RgbImage {
-        width: 2 * size,
-        height: size,
+        width,
+        height,
         data,
     })
 }

@@ -11,6 +11,9 @@ use super::MetricError;
 /// Per-image values, one entry per image in input order; `null` where the image does not count.
 #[derive(Debug, Clone, Serialize)]
 pub struct PerImage {
+    /// The dataset's id of each image (`storm discover`), so a value can be traced to its file.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub image_id: Option<Vec<String>>,
     pub fg_ari: Vec<Option<f64>>,
     pub mbo_instance: Vec<Option<f64>>,
     pub mbo_class: Vec<Option<f64>>,
@@ -73,6 +76,7 @@ impl MetricsReport {
             config: *acc.config(),
             protocol: PROTOCOL,
             per_image: PerImage {
+                image_id: None,
                 fg_ari: images.iter().map(|i| i.fg_ari).collect(),
                 mbo_instance: images.iter().map(|i| i.mbo_instance).collect(),
                 mbo_class: images.iter().map(|i| i.mbo_class).collect(),
@@ -122,7 +126,7 @@ impl MetricsReport {
         }
         let c = &self.counts;
         format!(
-            "{head}\n{rule}\n{row}\n\n{} images; FG-ARI over {}, mBO^i and CorLoc over {}, mBO^c over {}{}.\n",
+            "{head}\n{rule}\n{row}\n\nValues in percent (the JSON has fractions). {} images; FG-ARI over {}, mBO^i and CorLoc over {}, mBO^c over {}{}.\n",
             c.images,
             c.images_fg_ari,
             c.images_mbo_instance,

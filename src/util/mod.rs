@@ -3,6 +3,7 @@
 
 pub mod config;
 pub mod device;
+pub mod font;
 pub mod fs;
 pub mod hash;
 pub mod hub;
