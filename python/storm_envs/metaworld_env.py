@@ -10,12 +10,21 @@ Frames come from our own renderer (render.py), raw; the Rust side orients them.
 """
 
 import pickle
+import warnings
 
 import mujoco
 import numpy as np
 
 from storm_envs import render as _render
 from storm_envs import shifts as _shifts
+
+# MetaWorld's scripted policies use proportional gains that overshoot on purpose, and move()
+# warns "Constant(s) may be too high" whenever a component leaves [-1, 1], i.e. on most steps of
+# every collect and rollout. The env clips actions to [-1, 1] itself, which is how the experts
+# are meant to run, so the warning tells a user nothing to act on: it is silenced here, for that
+# message from that module only.
+warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high",
+                        category=UserWarning, module=r"metaworld\.policies\.policy")
 
 HORIZON = 500  # MetaWorld's max_path_length; a 501st step raises ValueError
 # Proprioception: hand position (3) and gripper opening (1), obs[0:4], as LeRobot's agent_pos.

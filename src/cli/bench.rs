@@ -15,7 +15,7 @@ use crate::backbones::Backbone;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// What to time: `backbone` (images/s of the frozen encoders) or `pretrain-step` (one stage-1
-    /// training step on cached features, the same sizes as `../shared/bench/torch_storm_step.py`).
+    /// training step on cached features, the same sizes as `benches/torch_storm_step.py`).
     pub what: String,
     /// pretrain-step: patches N.
     #[arg(long, default_value_t = 256)]
@@ -44,6 +44,8 @@ pub struct Args {
     /// Models: dinov2-small, dinov2-base, dinov2-large, clip-b16, clip-b16-dense.
     #[arg(long, default_value = "dinov2-small,dinov2-base,clip-b16")]
     pub models: String,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
 }
 
 /// Build a model with random N(0, 0.02) weights: a first pass over a `VarMap` discovers the

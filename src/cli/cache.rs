@@ -21,6 +21,8 @@ pub struct Args {
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {

@@ -65,6 +65,8 @@ pub struct Args {
     /// Internal: run as worker I of N (`I/N`), spawned by a parent `storm collect`.
     #[arg(long, hide = true)]
     pub worker: Option<String>,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 struct Plan {

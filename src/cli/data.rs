@@ -22,25 +22,30 @@ pub struct Args {
 pub enum DataCommand {
     /// Decode a dataset, print a summary and optionally dump its instance masks.
     Inspect(InspectArgs),
-    /// Import LIBERO / robomimic HDF5 demonstrations (`data/demo_<i>`) into an episode dataset.
+    /// Import LIBERO / robomimic HDF5 demonstrations (`data/demo_<i>`) into an episode dataset;
+    /// success comes from the rewards (LIBERO's files: assumed successful).
     Import(ImportArgs),
 }
 
 #[derive(Debug, clap::Args)]
 pub struct ImportArgs {
-    /// The `*_demo.hdf5` file.
+    /// A demonstration file with observations: LIBERO's (scripts/create_dataset.py) or
+    /// robomimic's own (dataset_states_to_obs.py, image observations).
     #[arg(long)]
     pub hdf5: PathBuf,
     /// Episode dataset folder (created, or extended when its settings match).
     #[arg(long)]
     pub out: PathBuf,
-    /// Task name (default: the file name without `_demo.hdf5`).
+    /// Task name (default: the file's BDDL name, else its instruction or env name, else the
+    /// file name without `_demo.hdf5`).
     #[arg(long)]
     pub task: Option<String>,
     /// Keep the frames as stored (robosuite's "opengl" files hold them upside down) instead of
     /// turning them upright.
     #[arg(long)]
     pub as_stored: bool,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 /// Dataset formats `storm data` understands; new formats add a variant here and an arm in `run`.
@@ -58,6 +63,7 @@ pub enum FormatArg {
 
 #[derive(Debug, clap::Args)]
 pub struct InspectArgs {
+    /// The dataset's format.
     #[arg(long, value_enum)]
     pub format: FormatArg,
     /// Dataset root (COCO/VOC folder; VG-COCO shard or folder of shards).

@@ -9,7 +9,8 @@ use candle_core::Device;
 
 use crate::data::{Dataset, Format, ImageRecord};
 use crate::eval::discovery::{
-    input_preprocess, overlay, save_overlay, score_batch, DiscoveryConfig, MaskSource, Protocol,
+    input_preprocess, overlay, save_overlay, score_batch, slot_legend, DiscoveryConfig, MaskSource,
+    Protocol,
 };
 use crate::eval::{MetricAccumulator, MetricConfig, MetricsReport};
 use crate::pipeline::{load_module, BackboneOverrides, FrozenModels};
@@ -38,8 +39,10 @@ pub struct Args {
     /// A `storm pretrain` run folder (module.safetensors + module.json).
     #[arg(long)]
     pub checkpoint: PathBuf,
+    /// The dataset's layout under --root.
     #[arg(long, value_enum)]
     pub dataset: DatasetArg,
+    /// Dataset folder (COCO: images + instances JSON; VOC: VOC2012 layout; VG-COCO: shards).
     #[arg(long)]
     pub root: PathBuf,
     /// COCO annotation file or VOC image-set list (defaults under --root).
@@ -48,8 +51,10 @@ pub struct Args {
     /// Metrics JSON; the Markdown table goes next to it (`.md`), overlays into `<stem>-overlays/`.
     #[arg(long)]
     pub out: PathBuf,
+    /// Which masks to score: the decoder's alpha masks or the slot-attention weights.
     #[arg(long, value_enum, default_value = "decoder")]
     pub masks: MasksArg,
+    /// Centre crop at the input and GT sizes (OCLF's tables), or full images at their own size.
     #[arg(long, value_enum, default_value = "center-crop")]
     pub protocol: ProtocolArg,
     /// GT resolution of the centre-crop protocol.
@@ -61,6 +66,7 @@ pub struct Args {
     /// FG-ARI only over images with at least this many objects (CTRL-O: 2; default: all, as OCLF).
     #[arg(long, default_value_t = 0)]
     pub ari_min_objects: usize,
+    /// Images per forward pass.
     #[arg(long, default_value_t = 16)]
     pub batch: usize,
     /// Overlays for the first N images.
@@ -69,10 +75,13 @@ pub struct Args {
     /// Score only the first N images.
     #[arg(long)]
     pub limit: Option<usize>,
+    /// Seed of the slot noise and of the noun choice when an image names more objects than slots.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     #[command(flatten)]
     pub backbones: BackboneArgs,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
 }
 
 /// Where the backbones of a trained module or policy are now, when they moved since training
@@ -133,6 +142,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     let stem = args.out.with_extension("");
     let overlay_dir = PathBuf::from(format!("{}-overlays", stem.display()));
     let bar = crate::util::progress::bar(n as u64, "discover");
+    let mut ids = Vec::with_capacity(n);
     let mut start = 0;
     while start < n {
         let end = (start + args.batch.max(1)).min(n);
@@ -151,9 +161,13 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         let per = shape[1] * shape[2] * shape[3];
         for (i, rec) in recs.iter().enumerate() {
             let idx = start + i;
+            ids.push(rec.id.clone());
             if idx < args.overlays {
+                let legend = slot_legend(rec, shape[1], &cfg, idx);
                 let img = overlay(
                     &rec.image,
+                    &rec.masks,
+                    &legend,
                     &masks[i * per..(i + 1) * per],
                     shape[1],
                     (shape[2], shape[3]),
@@ -168,7 +182,8 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         start = end;
     }
     bar.finish_and_clear();
-    let report = MetricsReport::new(&acc);
+    let mut report = MetricsReport::new(&acc);
+    report.per_image.image_id = Some(ids);
     report.write_json(&args.out)?;
     let name = format!("STORM ({})", args.checkpoint.display());
     let md = report.markdown(&name);

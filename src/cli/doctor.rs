@@ -25,6 +25,8 @@ pub struct Args {
     /// Image size for --bench.
     #[arg(long, default_value_t = 224)]
     pub bench_size: usize,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {

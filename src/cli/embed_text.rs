@@ -24,6 +24,8 @@ pub struct Args {
     /// The texts to embed.
     #[arg(required = true)]
     pub texts: Vec<String>,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
 }
 
 pub fn run(args: Args, device: &Device) -> Result<()> {

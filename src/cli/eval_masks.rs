@@ -30,6 +30,8 @@ pub struct Args {
     /// Row label of the printed table.
     #[arg(long, default_value = "model")]
     pub name: String,
+    #[command(flatten)]
+    pub threads: super::ThreadsArgs,
 }
 
 pub fn run(args: Args, threads: Option<usize>) -> Result<()> {

@@ -25,6 +25,7 @@ pub struct Args {
     /// (org/name) in the local Hugging Face cache.
     #[arg(long)]
     pub model: String,
+    /// Which features: DINOv2 patch tokens, the CLIP vision tower, or dense CLIP patch features.
     #[arg(long, value_enum)]
     pub kind: Kind,
     /// An image (PNG/JPEG), a folder of images, or a .safetensors file holding normalised pixels.
@@ -52,6 +53,8 @@ pub struct Args {
     /// Images per forward pass.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

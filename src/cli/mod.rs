@@ -24,18 +24,66 @@ use clap::{Parser, Subcommand};
     about = "STORM: task-aware object-centric slots on frozen foundation models"
 )]
 pub struct Cli {
-    /// Compute device: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`).
-    #[arg(long, global = true, default_value = "cpu")]
-    pub device: String,
-    /// CPU threads for candle's kernels (default: all cores).
-    #[arg(long, global = true)]
+    /// As the subcommand's own --device (accepted here only by commands that run a model).
+    #[arg(long)]
+    pub device: Option<String>,
+    /// As the subcommand's own --threads (accepted here only by commands that use it).
+    #[arg(long)]
     pub threads: Option<usize>,
-    /// Python venv for the simulators (default: $STORM_VENV, else ./.venv); made by
-    /// scripts/setup-python.sh.
-    #[arg(long, global = true)]
+    /// As the subcommand's own --python-venv (accepted here only by commands that run Python).
+    #[arg(long)]
     pub python_venv: Option<std::path::PathBuf>,
+    /// On an error, also print what the one-line message leaves out (a Python traceback).
+    #[arg(long, short, global = true)]
+    pub verbose: bool,
     #[command(subcommand)]
     pub command: Command,
+}
+
+/// Where candle runs: flattened into the commands that run a model, so the flags are listed (and
+/// accepted) only where they act.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ComputeArgs {
+    /// Compute device: cpu, cuda or cuda:N (CUDA needs a build with `--features cuda`)
+    /// [default: cpu].
+    #[arg(long)]
+    pub device: Option<String>,
+    #[command(flatten)]
+    pub threads: ThreadsArgs,
+}
+
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ThreadsArgs {
+    /// CPU threads for the kernels (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+/// The embedded Python's venv: flattened into the commands that start it.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct PythonArgs {
+    /// Python venv for the simulators (default: $STORM_VENV, else .venv here or in storm's
+    /// repository; LIBERO: $STORM_LIBERO_VENV, else .venv-libero); made by scripts/setup-*.sh.
+    #[arg(long)]
+    pub python_venv: Option<std::path::PathBuf>,
+}
+
+/// A top-level flag moves into the subcommand's own one (which wins); a command the flag does
+/// nothing for refuses it rather than ignoring it.
+fn merge<T>(
+    flag: &str,
+    top: Option<T>,
+    sub: Option<&mut Option<T>>,
+    command: &str,
+) -> anyhow::Result<()> {
+    match (top, sub) {
+        (Some(v), Some(slot)) => {
+            slot.get_or_insert(v);
+            Ok(())
+        }
+        (Some(_), None) => anyhow::bail!("{flag} does nothing for `storm {command}`"),
+        (None, _) => Ok(()),
+    }
 }
 
 #[derive(Debug, Subcommand)]
@@ -70,26 +118,214 @@ pub enum Command {
     Doctor(doctor::Args),
 }
 
+/// What the binary prints for a failed command: `error: ...` and each cause not already part of
+/// the message (a typed error that quotes its OS error would otherwise show it twice); with
+/// `verbose`, the Python traceback behind it too.
+pub fn error_report(e: &anyhow::Error, verbose: bool) -> String {
+    let top = e.to_string();
+    let mut out = format!("error: {top}\n");
+    let mut shown = top;
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if shown.contains(&c) {
+            continue;
+        }
+        out.push_str(&format!("  caused by: {c}\n"));
+        shown.push_str(&c);
+    }
+    let traceback = e
+        .chain()
+        .find_map(|c| c.downcast_ref::<crate::envs::EnvError>())
+        .and_then(|env| env.traceback());
+    if let (true, Some(tb)) = (verbose, traceback) {
+        out.push_str(tb);
+        out.push('\n');
+    }
+    out
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    if let Some(n) = cli.threads {
+    let Cli {
+        device,
+        threads,
+        python_venv,
+        mut command,
+        ..
+    } = cli;
+    let name = command.name();
+    {
+        let (d, t, p) = command.flags();
+        merge("--device", device, d, name)?;
+        merge("--threads", threads, t, name)?;
+        merge("--python-venv", python_venv, p, name)?;
+    }
+    let (d, t, _) = command.flags();
+    let device = d.and_then(|d| d.clone()).unwrap_or_else(|| "cpu".into());
+    let threads = t.and_then(|t| *t);
+    if let Some(n) = threads {
         // candle sizes its gemm and rayon pools from this variable; set before the first op.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
-    let device = crate::util::device::parse_device(&cli.device)?;
-    match cli.command {
+    let device = crate::util::device::parse_device(&device)?;
+    match command {
         Command::Features(a) => features::run(a, &device),
         Command::EmbedText(a) => embed_text::run(a, &device),
-        Command::EvalMasks(a) => eval_masks::run(a, cli.threads),
+        Command::EvalMasks(a) => eval_masks::run(a, threads),
         Command::Bench(a) => bench::run(a, &device),
-        Command::Data(a) => data::run(a, cli.python_venv.as_deref()),
+        Command::Data(a) => {
+            let venv = match &a.command {
+                data::DataCommand::Import(i) => i.python.python_venv.clone(),
+                data::DataCommand::Inspect(_) => None,
+            };
+            data::run(a, venv.as_deref())
+        }
         Command::Synth(a) => synth::run(a),
         Command::Pretrain(a) => pretrain::run(a, &device),
         Command::Cache(a) => cache::run(a, &device),
         Command::Discover(a) => discover::run(a, &device),
-        Command::Collect(a) => collect::run(a, cli.python_venv.as_deref()),
-        Command::Rollout(a) => rollout::run(a, cli.python_venv.as_deref()),
-        Command::Tasks(a) => rollout::run_tasks(a, cli.python_venv.as_deref()),
-        Command::Nouns(a) => nouns::run(a, cli.python_venv.as_deref()),
-        Command::Doctor(a) => doctor::run(a, cli.python_venv.as_deref()),
+        Command::Collect(a) => {
+            let venv = a.python.python_venv.clone();
+            collect::run(a, venv.as_deref())
+        }
+        Command::Rollout(a) => {
+            let venv = a.python.python_venv.clone();
+            rollout::run(a, venv.as_deref())
+        }
+        Command::Tasks(a) => {
+            let venv = a.python.python_venv.clone();
+            rollout::run_tasks(a, venv.as_deref())
+        }
+        Command::Nouns(a) => {
+            let venv = a.python.python_venv.clone();
+            nouns::run(a, venv.as_deref())
+        }
+        Command::Doctor(a) => {
+            let venv = a.python.python_venv.clone();
+            doctor::run(a, venv.as_deref())
+        }
+    }
+}
+
+type Flags<'a> = (
+    Option<&'a mut Option<String>>,
+    Option<&'a mut Option<usize>>,
+    Option<&'a mut Option<std::path::PathBuf>>,
+);
+
+impl Command {
+    /// The subcommand's name as typed.
+    fn name(&self) -> &'static str {
+        match self {
+            Command::Features(_) => "features",
+            Command::EmbedText(_) => "embed-text",
+            Command::EvalMasks(_) => "eval-masks",
+            Command::Bench(_) => "bench",
+            Command::Data(_) => "data",
+            Command::Synth(_) => "synth",
+            Command::Pretrain(_) => "pretrain",
+            Command::Cache(_) => "cache",
+            Command::Discover(_) => "discover",
+            Command::Collect(_) => "collect",
+            Command::Rollout(_) => "rollout",
+            Command::Tasks(_) => "tasks",
+            Command::Nouns(_) => "nouns",
+            Command::Doctor(_) => "doctor",
+        }
+    }
+
+    /// The subcommand's own --device, --threads, --python-venv, where it has them.
+    fn flags(&mut self) -> Flags<'_> {
+        fn compute(c: &mut ComputeArgs) -> Flags<'_> {
+            (Some(&mut c.device), Some(&mut c.threads.threads), None)
+        }
+        fn python(p: &mut PythonArgs) -> Flags<'_> {
+            (None, None, Some(&mut p.python_venv))
+        }
+        match self {
+            Command::Features(a) => compute(&mut a.compute),
+            Command::EmbedText(a) => compute(&mut a.compute),
+            Command::Bench(a) => compute(&mut a.compute),
+            Command::Pretrain(a) => compute(&mut a.compute),
+            Command::Cache(a) => compute(&mut a.compute),
+            Command::Discover(a) => compute(&mut a.compute),
+            Command::EvalMasks(a) => (None, Some(&mut a.threads.threads), None),
+            Command::Data(a) => match &mut a.command {
+                data::DataCommand::Import(i) => python(&mut i.python),
+                data::DataCommand::Inspect(_) => (None, None, None),
+            },
+            Command::Collect(a) => python(&mut a.python),
+            Command::Rollout(a) => python(&mut a.python),
+            Command::Tasks(a) => python(&mut a.python),
+            Command::Nouns(a) => python(&mut a.python),
+            Command::Doctor(a) => python(&mut a.python),
+            Command::Synth(_) => (None, None, None),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// Every option and argument of every subcommand, as `storm <path> --<id>`.
+    fn walk(c: &clap::Command, path: &str, out: &mut Vec<(String, String, bool)>) {
+        for a in c.get_arguments() {
+            let id = a.get_id().as_str().to_string();
+            if matches!(id.as_str(), "help" | "version") || a.is_hide_set() {
+                continue;
+            }
+            out.push((path.to_string(), id, a.get_help().is_some()));
+        }
+        for s in c.get_subcommands() {
+            if s.get_name() != "help" {
+                walk(
+                    s,
+                    &format!("{path} {}", s.get_name()).trim().to_string(),
+                    out,
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn every_option_has_help_and_flags_appear_only_where_they_act() {
+        let mut cmd = super::Cli::command();
+        cmd.build();
+        let mut all = Vec::new();
+        walk(&cmd, "", &mut all);
+        let undocumented: Vec<String> = all
+            .iter()
+            .filter(|(_, _, help)| !help)
+            .map(|(p, id, _)| format!("storm {p} {id}"))
+            .collect();
+        assert!(undocumented.is_empty(), "no help text: {undocumented:?}");
+        let has = |path: &str, id: &str| all.iter().any(|(p, i, _)| p == path && i == id);
+        for p in [
+            "features",
+            "pretrain",
+            "discover",
+            "bench",
+            "cache",
+            "embed-text",
+        ] {
+            assert!(has(p, "device") && has(p, "threads"), "{p}");
+        }
+        for p in [
+            "nouns",
+            "rollout",
+            "tasks",
+            "collect",
+            "doctor",
+            "data import",
+        ] {
+            assert!(has(p, "python_venv") && !has(p, "device"), "{p}");
+        }
+        for p in ["synth", "data inspect"] {
+            assert!(
+                !has(p, "device") && !has(p, "threads") && !has(p, "python_venv"),
+                "{p}"
+            );
+        }
+        assert!(has("eval-masks", "threads") && !has("eval-masks", "device"));
     }
 }

@@ -12,6 +12,8 @@ pub struct Args {
     /// Instructions, e.g. "pick up the puck and place it at the goal".
     #[arg(required = true)]
     pub text: Vec<String>,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {

@@ -29,13 +29,15 @@ pub struct Args {
     /// Stop after this step as an interruption would (the schedule still spans optim.steps).
     #[arg(long)]
     pub stop_at: Option<u64>,
-    /// Hide the progress bar.
+    /// Hide the header line and the progress (bar on a terminal, lines in a log).
     #[arg(long)]
     pub quiet: bool,
     /// Record losses, a held-out image and its slot masks to this rerun .rrd file (needs a build
     /// with `--features rerun`).
     #[arg(long)]
     pub rerun: Option<PathBuf>,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
 }
 
 pub fn open_dataset(
@@ -53,6 +55,12 @@ pub fn open_dataset(
 pub fn run(args: Args, device: &Device) -> Result<()> {
     let run_dir = RunDir::new(&args.out);
     let mut cfg: PretrainConfig = if args.resume {
+        if !run_dir.config_path().is_file() {
+            bail!(
+                "--resume: no run to resume in {} (it has no config.toml); start one with --config FILE",
+                args.out.display()
+            );
+        }
         run_dir.read_config()?
     } else {
         let Some(path) = &args.config else {
@@ -70,6 +78,19 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         cfg.optim.steps = s;
     }
     cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    // Printed before the minutes of model loading and feature caching, so a log shows at once
+    // what is running (stderr: stdout carries only the result).
+    if !args.quiet {
+        eprintln!(
+            "pretrain: {} steps of batch {} on {} ({}), run in {}{}",
+            cfg.optim.steps,
+            cfg.optim.batch_size,
+            args.data.display(),
+            format!("{:?}", cfg.data.format).to_lowercase(),
+            args.out.display(),
+            if args.resume { ", resuming" } else { "" }
+        );
+    }
     let (frozen, _, train, val) = open_and_cache(&cfg, &args.data, device, args.quiet)?;
     let train: Vec<&Scene> = train.iter().collect();
     let val: Vec<&Scene> = val.iter().collect();
@@ -107,7 +128,7 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     if let Some(d) = s.discovery {
         let pct = |v: Option<f64>| v.map_or("n/a".to_string(), |x| format!("{:.1}", 100.0 * x));
         println!(
-            "  held-out discovery: FG-ARI {} mBO^i {} mBO^c {}",
+            "  held-out discovery (percent; metrics.jsonl has fractions): FG-ARI {} mBO^i {} mBO^c {}",
             pct(d.fg_ari),
             pct(d.mbo_instance),
             pct(d.mbo_class)

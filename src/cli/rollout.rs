@@ -44,9 +44,22 @@ impl Policy {
     }
 }
 
+/// The simulators `--env` names.
+const ENVS: &[&str] = &["metaworld", "libero"];
+
+/// LIBERO runs in its own venv (`.venv-libero`), found without `--python-venv`.
+fn venv_for(env: &str) -> python::Venv {
+    if env == "libero" {
+        python::Venv::Libero
+    } else {
+        python::Venv::Main
+    }
+}
+
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
-    /// Simulator: metaworld or libero (LIBERO needs its venv: --python-venv .venv-libero).
+    /// Simulator: metaworld or libero (LIBERO runs in .venv-libero, made by
+    /// scripts/setup-libero.sh).
     #[arg(long, default_value = "metaworld")]
     pub env: String,
     /// LIBERO suite: libero_spatial, libero_object, libero_goal, libero_10, libero_90.
@@ -58,6 +71,7 @@ pub struct Args {
     /// Rollouts (the paper evaluates 50 per task).
     #[arg(long, default_value_t = 50)]
     pub episodes: usize,
+    /// Which fixed policy acts: MetaWorld's scripted expert, zero actions, or uniform random ones.
     #[arg(long, value_enum)]
     pub policy: Policy,
     /// Episode k uses seed seed_base + k.
@@ -88,6 +102,8 @@ pub struct Args {
     /// JSON-lines results: one line per episode, then a summary line.
     #[arg(long)]
     pub log: Option<PathBuf>,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -98,6 +114,8 @@ pub struct TasksArgs {
     /// LIBERO suite (required for libero).
     #[arg(long)]
     pub suite: Option<String>,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 enum Sim {
@@ -189,11 +207,19 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
     }
+    if !ENVS.contains(&args.env.as_str()) {
+        // Before the policy check: "the expert exists for MetaWorld only" would hide the typo.
+        bail!(
+            "unknown --env `{}`: expected {}",
+            args.env,
+            ENVS.join(" or ")
+        );
+    }
     if args.policy == Policy::Expert && args.env != "metaworld" {
         // LIBERO's demonstrations are human teleoperation; it ships no scripted policies.
         bail!("--policy expert exists for MetaWorld only (use zero or random)");
     }
-    python::start(venv)?;
+    python::start_in(venv, venv_for(&args.env))?;
     let (mut sim, render, fps, proprio_dim) = build(&args)?;
     let task = sim.task();
     let instruction = sim.env().instruction().to_string();
@@ -333,7 +359,7 @@ pub fn run_tasks(args: TasksArgs, venv: Option<&Path>) -> Result<()> {
                     libero::SUITES.join(", ")
                 );
             }
-            python::start(venv)?;
+            python::start_in(venv, python::Venv::Libero)?;
             for t in libero::tasks(suite)? {
                 println!("{}\t{}\t{}", t.index, t.name, t.instruction);
             }

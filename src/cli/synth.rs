@@ -11,23 +11,26 @@ pub struct Args {
     /// Output folder: images/ and instances.json are written here.
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, default_value_t = 100)]
-    pub images: usize,
+    /// Number of scenes to generate (at least 1).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..))]
+    pub images: u64,
     /// The same seed gives the same scenes, byte for byte.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Square image side in pixels.
     #[arg(long, default_value_t = 224)]
     pub size: usize,
+    /// Fewest objects per scene.
     #[arg(long, default_value_t = 2)]
     pub min_objects: usize,
+    /// Most objects per scene.
     #[arg(long, default_value_t = 5)]
     pub max_objects: usize,
 }
 
 pub fn run(args: Args) -> Result<()> {
     let cfg = SynthConfig {
-        images: args.images,
+        images: args.images as usize,
         seed: args.seed,
         size: args.size,
         min_objects: args.min_objects,

@@ -364,12 +364,13 @@ fn default_annotation_file(root: &Path) -> Result<PathBuf, DataError> {
         1 => Ok(found.remove(0)),
         0 => Err(DataError::invalid(
             root,
-            "no COCO annotation file: expected instances.json or annotations/instances_*.json (or pass --ann)",
+            "no COCO annotation file: expected instances.json or annotations/instances_*.json \
+             (or name one: `data inspect --ann`, `discover --ann`, `data.ann` in a pretrain config)",
         )),
         _ => Err(DataError::invalid(
             &ann_dir,
             format!(
-                "several annotation files ({}); choose one with --ann",
+                "several annotation files ({}); name one (`--ann`, or `data.ann` in a pretrain config)",
                 found.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
             ),
         )),

@@ -33,12 +33,19 @@ impl RgbImage {
     }
 }
 
-/// Decode a PNG or JPEG file to RGB (alpha dropped, grey expanded).
+/// Decode a PNG or JPEG file to RGB (alpha dropped, grey expanded). The format is read from the
+/// file's first bytes, not its extension: datasets hold PNGs named `.jpg`.
 pub fn load(path: &Path) -> Result<RgbImage, ImageError> {
-    let img = image::open(path).map_err(|e| ImageError::Decode {
+    let err = |message: String| ImageError::Decode {
         path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
+        message,
+    };
+    let img = image::ImageReader::open(path)
+        .map_err(|e| err(e.to_string()))?
+        .with_guessed_format()
+        .map_err(|e| err(e.to_string()))?
+        .decode()
+        .map_err(|e| err(e.to_string()))?;
     let rgb = img.to_rgb8();
     Ok(RgbImage {
         width: rgb.width() as usize,

@@ -17,6 +17,7 @@
 pub mod coco;
 pub mod episodes;
 pub mod feature_cache;
+pub mod frames;
 pub mod image;
 pub mod nouns_select;
 pub mod npy;
@@ -156,6 +157,10 @@ impl Dataset {
     /// has a default under `root`, see [`coco::CocoDataset::open_root`], [`voc::VocDataset::open`]);
     /// VG-COCO takes none.
     pub fn open(format: Format, root: &Path, ann: Option<&Path>) -> Result<Self, DataError> {
+        // Said first: otherwise a mistyped folder reads as "no annotation file" inside it.
+        if !root.exists() {
+            return Err(DataError::invalid(root, "no such file or folder"));
+        }
         Ok(match format {
             Format::Coco => Self::Coco(coco::CocoDataset::open_root(root, ann)?),
             Format::VgCoco => {
