@@ -6,7 +6,7 @@ use std::path::PathBuf;
 
 use candle_core::{Device, Tensor};
 
-/// `tests/fixtures/<rel>` (copies of `../shared/fixtures`, so a fresh clone tests on its own).
+/// `tests/fixtures/<rel>` (in the repository, so a fresh clone tests on its own).
 pub fn fixture(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("tests/fixtures")
