@@ -278,11 +278,7 @@ mod tests {
         }
         for s in c.get_subcommands() {
             if s.get_name() != "help" {
-                walk(
-                    s,
-                    &format!("{path} {}", s.get_name()).trim().to_string(),
-                    out,
-                );
+                walk(s, format!("{path} {}", s.get_name()).trim(), out);
             }
         }
     }

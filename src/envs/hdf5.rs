@@ -315,7 +315,7 @@ fn file_error(py: Python<'_>, e: PyErr, file: &Path, ctx: &str) -> EnvError {
     let is_refusal = e
         .get_type(py)
         .name()
-        .map(|n| n.to_string() == "ImportError_")
+        .map(|n| n == "ImportError_")
         .unwrap_or(false);
     if is_refusal {
         let message = e.value(py).to_string();
