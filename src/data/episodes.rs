@@ -30,7 +30,7 @@
 //! Format v2 stores every u8 frame tensor `X` losslessly as one PNG per frame ([`super::frames`]):
 //! `X.png` (u8, the streams back to back) and `X.png_offsets` (i64, T + 1), with `X`'s shape in
 //! `__metadata__["storm.frames"]` (`{"X": [T, H, W, 3]}`); [`EpisodeStore::load`] decodes them, so
-//! readers see `X` as in v1. Rendered frames shrink several-fold (README, "Costs"). v1 files
+//! readers see `X` as in v1. MetaWorld renders shrink 2.5 × this way (README). v1 files
 //! (raw frames) still read, and a v1 dataset that is extended stays v1.
 
 use std::collections::{BTreeMap, HashMap};
