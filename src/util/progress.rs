@@ -3,7 +3,7 @@
 //! know print them:
 //!
 //! ```text
-//! pretrain loss 0.5123 rec 0.4210 sem 0.512 pen 0.390: 120/1000 (12%), 10.4/s, ETA 1m25s
+//! pretrain loss L rec R sem S pen P: 120/1000 (12%), 10.4/s, ETA 1m25s
 //! ```
 //!
 //! A bar prints nothing until its first update or one interval has passed, so a command that
