@@ -14,6 +14,7 @@ mod nouns;
 mod pretrain;
 mod rollout;
 mod synth;
+mod train_policy;
 
 use clap::{Parser, Subcommand};
 
@@ -108,7 +109,9 @@ pub enum Command {
     Discover(discover::Args),
     /// Scripted-expert demonstrations (MetaWorld) into an episode dataset.
     Collect(collect::Args),
-    /// Play episodes of one task with a fixed policy (expert, zero, random); success rate.
+    /// Stage 2: train a policy on demonstrations from slots (or another visual model).
+    TrainPolicy(train_policy::Args),
+    /// Play episodes of one task with a fixed or trained policy; success rate.
     Rollout(rollout::Args),
     /// List the tasks of a simulator (LIBERO: of one suite) with their instructions.
     Tasks(rollout::TasksArgs),
@@ -183,13 +186,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Pretrain(a) => pretrain::run(a, &device),
         Command::Cache(a) => cache::run(a, &device),
         Command::Discover(a) => discover::run(a, &device),
+        Command::TrainPolicy(a) => {
+            let venv = a.python.python_venv.clone();
+            train_policy::run(a, &device, venv.as_deref())
+        }
         Command::Collect(a) => {
             let venv = a.python.python_venv.clone();
             collect::run(a, venv.as_deref())
         }
         Command::Rollout(a) => {
             let venv = a.python.python_venv.clone();
-            rollout::run(a, venv.as_deref())
+            rollout::run(a, &device, venv.as_deref())
         }
         Command::Tasks(a) => {
             let venv = a.python.python_venv.clone();
@@ -225,6 +232,7 @@ impl Command {
             Command::Pretrain(_) => "pretrain",
             Command::Cache(_) => "cache",
             Command::Discover(_) => "discover",
+            Command::TrainPolicy(_) => "train-policy",
             Command::Collect(_) => "collect",
             Command::Rollout(_) => "rollout",
             Command::Tasks(_) => "tasks",
@@ -241,6 +249,14 @@ impl Command {
         fn python(p: &mut PythonArgs) -> Flags<'_> {
             (None, None, Some(&mut p.python_venv))
         }
+        // A learned policy runs on candle inside the simulator's loop.
+        fn both<'a>(c: &'a mut ComputeArgs, p: &'a mut PythonArgs) -> Flags<'a> {
+            (
+                Some(&mut c.device),
+                Some(&mut c.threads.threads),
+                Some(&mut p.python_venv),
+            )
+        }
         match self {
             Command::Features(a) => compute(&mut a.compute),
             Command::EmbedText(a) => compute(&mut a.compute),
@@ -254,7 +270,8 @@ impl Command {
                 data::DataCommand::Inspect(_) => (None, None, None),
             },
             Command::Collect(a) => python(&mut a.python),
-            Command::Rollout(a) => python(&mut a.python),
+            Command::Rollout(a) => both(&mut a.compute, &mut a.python),
+            Command::TrainPolicy(a) => both(&mut a.compute, &mut a.python),
             Command::Tasks(a) => python(&mut a.python),
             Command::Nouns(a) => python(&mut a.python),
             Command::Doctor(a) => python(&mut a.python),
@@ -306,14 +323,10 @@ mod tests {
         ] {
             assert!(has(p, "device") && has(p, "threads"), "{p}");
         }
-        for p in [
-            "nouns",
-            "rollout",
-            "tasks",
-            "collect",
-            "doctor",
-            "data import",
-        ] {
+        for p in ["rollout", "train-policy"] {
+            assert!(has(p, "device") && has(p, "python_venv"), "{p}");
+        }
+        for p in ["nouns", "tasks", "collect", "doctor", "data import"] {
             assert!(has(p, "python_venv") && !has(p, "device"), "{p}");
         }
         for p in ["synth", "data inspect"] {
