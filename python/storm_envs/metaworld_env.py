@@ -144,6 +144,9 @@ def expert_action(task, state):
     object outside any env gives the same action as `MetaWorldEnv.expert_action`."""
     policy = _EXPERTS.get(task)
     if policy is None:
+        # Imported here, as in MetaWorldEnv: metaworld loads late (see task_names).
+        from metaworld.policies import ENV_POLICY_MAP
+
         policy = _EXPERTS[task] = ENV_POLICY_MAP[task]()
     return np.asarray(policy.get_action(np.asarray(state, dtype=np.float64)), dtype=np.float32)
 
