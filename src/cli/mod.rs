@@ -8,10 +8,12 @@ mod data;
 mod discover;
 mod doctor;
 mod embed_text;
+mod eval;
 mod eval_masks;
 mod features;
 mod nouns;
 mod pretrain;
+mod report;
 mod rollout;
 mod synth;
 mod train_policy;
@@ -113,6 +115,11 @@ pub enum Command {
     TrainPolicy(train_policy::Args),
     /// Play episodes of one task with a fixed or trained policy; success rate.
     Rollout(rollout::Args),
+    /// Success rates of a policy in and out of distribution (per-episode records, resumable,
+    /// worker processes, shards); results.json / results.md.
+    Eval(eval::Args),
+    /// Merge evaluation folders into the paper's table layouts, with deltas against a baseline.
+    Report(report::Args),
     /// List the tasks of a simulator (LIBERO: of one suite) with their instructions.
     Tasks(rollout::TasksArgs),
     /// Nouns of an instruction (spaCy) plus "robot arm", one per line.
@@ -198,6 +205,11 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             let venv = a.python.python_venv.clone();
             rollout::run(a, &device, venv.as_deref())
         }
+        Command::Eval(a) => {
+            let venv = a.python.python_venv.clone();
+            eval::run(a, &device, venv.as_deref())
+        }
+        Command::Report(a) => report::run(a),
         Command::Tasks(a) => {
             let venv = a.python.python_venv.clone();
             rollout::run_tasks(a, venv.as_deref())
@@ -235,6 +247,8 @@ impl Command {
             Command::TrainPolicy(_) => "train-policy",
             Command::Collect(_) => "collect",
             Command::Rollout(_) => "rollout",
+            Command::Eval(_) => "eval",
+            Command::Report(_) => "report",
             Command::Tasks(_) => "tasks",
             Command::Nouns(_) => "nouns",
             Command::Doctor(_) => "doctor",
@@ -272,6 +286,8 @@ impl Command {
             Command::Collect(a) => python(&mut a.python),
             Command::Rollout(a) => both(&mut a.compute, &mut a.python),
             Command::TrainPolicy(a) => both(&mut a.compute, &mut a.python),
+            Command::Eval(a) => both(&mut a.compute, &mut a.python),
+            Command::Report(_) => (None, None, None),
             Command::Tasks(a) => python(&mut a.python),
             Command::Nouns(a) => python(&mut a.python),
             Command::Doctor(a) => python(&mut a.python),
@@ -323,13 +339,13 @@ mod tests {
         ] {
             assert!(has(p, "device") && has(p, "threads"), "{p}");
         }
-        for p in ["rollout", "train-policy"] {
+        for p in ["rollout", "train-policy", "eval"] {
             assert!(has(p, "device") && has(p, "python_venv"), "{p}");
         }
         for p in ["nouns", "tasks", "collect", "doctor", "data import"] {
             assert!(has(p, "python_venv") && !has(p, "device"), "{p}");
         }
-        for p in ["synth", "data inspect"] {
+        for p in ["synth", "data inspect", "report"] {
             assert!(
                 !has(p, "device") && !has(p, "threads") && !has(p, "python_venv"),
                 "{p}"

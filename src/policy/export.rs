@@ -84,6 +84,24 @@ impl PolicyInfo {
         Ok(info)
     }
 
+    /// A hash of the folder's content (policy.json and every weight file): what identifies a
+    /// trained policy in evaluation records.
+    pub fn fingerprint(dir: &Path) -> Result<String, PolicyError> {
+        let mut h = crate::util::hash::FNV_OFFSET;
+        for f in ["policy.json", "policy.safetensors", "module.safetensors"] {
+            let p = dir.join(f);
+            if !p.is_file() && f == "module.safetensors" {
+                continue;
+            }
+            let bytes = std::fs::read(&p).map_err(|e| PolicyError::File {
+                path: p.clone(),
+                message: e.to_string(),
+            })?;
+            h = crate::util::hash::fnv1a(&bytes, h);
+        }
+        Ok(format!("{h:016x}"))
+    }
+
     pub fn write(&self, dir: &Path) -> Result<(), PolicyError> {
         let path = Self::path(dir);
         let json = serde_json::to_vec_pretty(self).map_err(|e| PolicyError::File {

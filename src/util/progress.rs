@@ -130,6 +130,18 @@ impl Progress {
         }
     }
 
+    /// A message line: above the bar on a terminal, as it is in a log.
+    pub fn println(&self, line: impl AsRef<str>) {
+        match &self.inner {
+            Inner::Bar(b) => b.println(line),
+            Inner::Plain(p) => {
+                // Under the lock, so it never lands inside a progress line of the ticker.
+                let _guard = p.state.lock();
+                eprintln!("{}", line.as_ref());
+            }
+        }
+    }
+
     /// Done: the bar stays on screen; a plain log gets a last line with the total time.
     pub fn finish(&self) {
         match &self.inner {
