@@ -15,7 +15,7 @@ use crate::backbones::Backbone;
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// What to time: `backbone` (images/s of the frozen encoders), `pretrain-step` (one stage-1
-    /// training step on cached features, the same sizes as `../shared/bench/torch_storm_step.py`),
+    /// training step on cached features, the same sizes as `benches/torch_storm_step.py`),
     /// `policy-step` (one stage-2 step per visual model on real demos and cached features) or
     /// `closed-loop` (one 224² frame → one action at batch 1: backbone, slots, policy).
     pub what: String,
@@ -58,6 +58,8 @@ pub struct Args {
     /// policy-step: visual models, comma-separated.
     #[arg(long, default_value = "storm,storm-frozen,dinov2,state,none")]
     pub visual: String,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
 }
 
 /// Build a model with random N(0, 0.02) weights: a first pass over a `VarMap` discovers the

@@ -92,6 +92,10 @@ pub struct Args {
     pub worker_of: Option<PathBuf>,
     #[arg(long, hide = true, default_value_t = 0)]
     pub worker_index: usize,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 /// Everything the flags and the suite decide, checked before any rollout.

@@ -27,9 +27,22 @@ use crate::eval::rollout::{learned_info, play_episode, policy_for, EpisodeOption
 use crate::eval::sim::SimSettings;
 use crate::util::log::MetricsLog;
 
+/// The simulators `--env` names.
+const ENVS: &[&str] = &["metaworld", "libero"];
+
+/// LIBERO runs in its own venv (`.venv-libero`), found without `--python-venv`.
+fn venv_for(env: &str) -> python::Venv {
+    if env == "libero" {
+        python::Venv::Libero
+    } else {
+        python::Venv::Main
+    }
+}
+
 #[derive(Debug, Clone, clap::Args)]
 pub struct Args {
-    /// Simulator: metaworld or libero (LIBERO needs its venv: --python-venv .venv-libero).
+    /// Simulator: metaworld or libero (LIBERO runs in .venv-libero, made by
+    /// scripts/setup-libero.sh).
     #[arg(long, default_value = "metaworld")]
     pub env: String,
     /// LIBERO suite: libero_spatial, libero_object, libero_goal, libero_10, libero_90.
@@ -73,6 +86,10 @@ pub struct Args {
     /// JSON-lines results: one line per episode, then a summary line.
     #[arg(long)]
     pub log: Option<PathBuf>,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
 }
 
 #[derive(Debug, clap::Args)]
@@ -83,11 +100,21 @@ pub struct TasksArgs {
     /// LIBERO suite (required for libero).
     #[arg(long)]
     pub suite: Option<String>,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Result<()> {
     if args.episodes == 0 {
         bail!("--episodes must be > 0");
+    }
+    if !ENVS.contains(&args.env.as_str()) {
+        // Before the policy check: "the expert exists for MetaWorld only" would hide the typo.
+        bail!(
+            "unknown --env `{}`: expected {}",
+            args.env,
+            ENVS.join(" or ")
+        );
     }
     let learned = learned_info(&args.policy)?;
     if let Some(info) = &learned {
@@ -119,7 +146,7 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
         // LIBERO's demonstrations are human teleoperation; it ships no scripted policies.
         bail!("--policy expert exists for MetaWorld only (use zero or random)");
     }
-    python::start(venv)?;
+    python::start_in(venv, venv_for(&args.env))?;
     let mut sim = settings.build(&args.task)?;
     let mut policy = policy_for(&args.policy, &mut sim, device)?;
     let task = sim.task().to_string();
@@ -241,7 +268,7 @@ pub fn run_tasks(args: TasksArgs, venv: Option<&Path>) -> Result<()> {
                     libero::SUITES.join(", ")
                 );
             }
-            python::start(venv)?;
+            python::start_in(venv, python::Venv::Libero)?;
             for t in libero::tasks(suite)? {
                 println!("{}\t{}\t{}", t.index, t.name, t.instruction);
             }

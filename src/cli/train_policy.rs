@@ -48,6 +48,10 @@ pub struct Args {
     pub rerun: Option<PathBuf>,
     #[command(flatten)]
     pub backbones: BackboneArgs,
+    #[command(flatten)]
+    pub compute: super::ComputeArgs,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 fn absolute(p: &std::path::Path) -> PathBuf {
