@@ -16,4 +16,7 @@ bash scripts/setup-python.sh
 # than skips when that venv is missing.
 bash scripts/setup-libero.sh
 export STORM_REQUIRE_LIBERO=1
+# onnx + onnxruntime for the import parity test (tests/import.rs), in ./.venv-onnx.
+bash scripts/setup-onnx.sh
+export STORM_REQUIRE_ONNX=1
 cargo test --locked "$@"

@@ -88,6 +88,75 @@ pub fn resolve_in(spec: &str, roots: &[PathBuf]) -> Result<PathBuf, ResolveError
     })
 }
 
+/// The cache root a new snapshot goes into: the first of [`cache_roots`], the one
+/// [`resolve_model`] looks in first.
+pub fn install_root() -> Option<PathBuf> {
+    cache_roots().into_iter().next()
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum InstallError {
+    #[error("`{0}` is not a hub id of the form org/name")]
+    BadId(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Install `files` (name, bytes) as snapshot `reference` of hub id `id` under `root`, laid out as
+/// `huggingface_hub` does (`models--org--name/snapshots/<ref>/`, `refs/main` naming it), so that
+/// [`resolve_model`] finds it. The snapshot is written into a temporary directory and renamed into
+/// place, then `refs/main` is replaced atomically: a reader sees the old snapshot or the new one,
+/// never a half-written one. Returns the snapshot directory.
+pub fn install_snapshot(
+    root: &Path,
+    id: &str,
+    reference: &str,
+    files: &[(&str, &[u8])],
+) -> Result<PathBuf, InstallError> {
+    let parts: Vec<&str> = id.split('/').collect();
+    let valid = |p: &str| {
+        !p.is_empty() && p != "." && p != ".." && !p.contains(['\\', ' ']) && !p.contains("--")
+    };
+    if parts.len() != 2 || !parts.iter().all(|p| valid(p)) || !valid(reference) {
+        return Err(InstallError::BadId(id.to_string()));
+    }
+    let base = root.join(format!("models--{}--{}", parts[0], parts[1]));
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| InstallError::Io { path, source }
+    };
+    let snapshots = base.join("snapshots");
+    std::fs::create_dir_all(&snapshots).map_err(io(&snapshots))?;
+    let tmp = snapshots.join(format!(".tmp-{reference}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    let result = (|| {
+        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+        for (name, bytes) in files {
+            let p = tmp.join(name);
+            crate::util::fs::atomic_write(&p, bytes).map_err(io(&p))?;
+        }
+        let snap = snapshots.join(reference);
+        // A rename cannot replace a non-empty directory: move the old copy aside first.
+        let old = snapshots.join(format!(".old-{reference}-{}", std::process::id()));
+        if snap.exists() {
+            std::fs::rename(&snap, &old).map_err(io(&snap))?;
+        }
+        std::fs::rename(&tmp, &snap).map_err(io(&snap))?;
+        let _ = std::fs::remove_dir_all(&old);
+        let refs = base.join("refs/main");
+        crate::util::fs::atomic_write(&refs, reference.as_bytes()).map_err(io(&refs))?;
+        Ok(snap)
+    })();
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&tmp);
+    }
+    result
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -116,6 +185,33 @@ mod tests {
             msg.contains("huggingface-cli download facebook/dinov2-giant"),
             "{msg}"
         );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn installed_snapshot_is_found_and_replaced_whole() {
+        let root = std::env::temp_dir().join(format!("storm-hub-install-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let snap = install_snapshot(&root, "org/model", "r1", &[("config.json", b"{}")]).unwrap();
+        assert_eq!(
+            resolve_in("org/model", std::slice::from_ref(&root)).unwrap(),
+            snap
+        );
+        // Re-installing the same reference replaces the directory: the stale file goes.
+        std::fs::write(snap.join("stale"), b"x").unwrap();
+        install_snapshot(&root, "org/model", "r1", &[("config.json", b"{\"a\":1}")]).unwrap();
+        assert!(!snap.join("stale").exists());
+        assert_eq!(
+            std::fs::read(snap.join("config.json")).unwrap(),
+            b"{\"a\":1}"
+        );
+        let snap2 = install_snapshot(&root, "org/model", "r2", &[("config.json", b"{}")]).unwrap();
+        assert_eq!(
+            resolve_in("org/model", std::slice::from_ref(&root)).unwrap(),
+            snap2
+        );
+        assert!(install_snapshot(&root, "no-slash", "r", &[]).is_err());
+        assert!(install_snapshot(&root, "a/../b", "r", &[]).is_err());
         std::fs::remove_dir_all(&root).unwrap();
     }
 }

@@ -9,3 +9,4 @@ pub mod hub;
 pub mod log;
 pub mod progress;
 pub mod rng;
+pub mod zip;
