@@ -116,6 +116,23 @@ class MetaWorldEnv:
         """The scripted expert's action for the current state (metaworld.policies)."""
         return np.asarray(self.policy.get_action(self.last_obs), dtype=np.float32)
 
+    def mask_entities(self):
+        """The entity table of this task's instance masks (render.entity_table): the Sawyer's
+        subtree is "robot arm", `tablelink` the table, every other top-level body its own entity."""
+        if getattr(self, "_entities", None) is None:
+            self._entities = _render.entity_table(self.env.model, ["right_arm_base_link"], _BODY_NOUNS)
+        return self._entities[0]
+
+    def masks(self):
+        """Per camera, upright (H, W) uint8 entity ids of the current state (0 = background)."""
+        self.mask_entities()
+        lut = self._entities[1]
+        out = []
+        for cam, how in zip(self.camera_ids, self.orientations):
+            ids = self.renderer.render_body_ids(self.env.data, cam)
+            out.append(_render.oriented(lut[ids], how))
+        return out
+
     def render_only(self):
         """Frames of the current state without stepping (for benchmarks and doctor)."""
         return self._observe(self.last_obs)[0]
@@ -140,3 +157,6 @@ def expert_action(task, state):
 
 
 _EXPERTS = {}
+
+# Top-level MetaWorld bodies whose XML name is not the noun an instruction uses for them.
+_BODY_NOUNS = {"tablelink": "table", "RetainingWall": "wall"}

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 
-use crate::data::episodes::{DatasetInfo, EpisodeBuffer, EpisodeMeta, EpisodeWriter};
+use crate::data::episodes::{DatasetInfo, EpisodeBuffer, EpisodeMeta, EpisodeWriter, MasksInfo};
 use crate::envs::metaworld::{self, FPS, PROPRIO_DIM};
 use crate::envs::render::RenderPreset;
 use crate::envs::{python, Env, EpisodeSpec, MetaWorld, MetaWorldConfig, RenderConfig, Shift};
@@ -62,6 +62,11 @@ pub struct Args {
     /// Worker processes.
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
+    /// Also record per-frame instance masks (`observation.masks.<camera>`, entity ids grouped
+    /// at body level: the robot, the table, each task object), for `storm discover --dataset
+    /// episodes`.
+    #[arg(long)]
+    pub masks: bool,
     /// Internal: run as worker I of N (`I/N`), spawned by a parent `storm collect`.
     #[arg(long, hide = true)]
     pub worker: Option<String>,
@@ -107,12 +112,31 @@ fn plan(args: &Args) -> Result<Plan> {
         0, // physics state size differs per task (nq + nv + 7 nmocap); see each file
         ACTION_DIM,
     );
+    let info = if args.masks {
+        info.with_masks(masks_info())
+    } else {
+        info
+    };
     let jobs = args
         .tasks
         .iter()
         .flat_map(|t| (0..args.episodes).map(move |k| (t.clone(), k)))
         .collect();
     Ok(Plan { render, info, jobs })
+}
+
+/// What `meta/info.json` says about the masks of a MetaWorld dataset.
+pub fn masks_info() -> MasksInfo {
+    MasksInfo {
+        source: "MuJoCo segmentation rendering (geoms and sites), grouped by body".into(),
+        grouping: "each child subtree of the world body is one entity: the Sawyer's \
+                   (right_arm_base_link's root, pedestal and gripper included) is \"robot arm\", \
+                   tablelink \"table\", RetainingWall \"wall\", storm's distractors \
+                   \"distractor\", every other one is named by its root body; world-body geoms \
+                   (floor), mocap bodies and empty pixels are background, id 0; each episode's \
+                   header lists its entity table (storm.masks)"
+            .into(),
+    }
 }
 
 pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
@@ -246,10 +270,23 @@ fn demo(
             );
         }
         let mut buffer = EpisodeBuffer::new();
+        let entities = if args.masks {
+            Some(env.mask_entities()?)
+        } else {
+            None
+        };
         loop {
+            // Rendered before the step: the masks belong to the frame the action is taken in.
+            let masks = match &entities {
+                Some(_) => Some(env.masks()?),
+                None => None,
+            };
             let action = env.expert_action()?;
             let step = env.step(&action)?;
             buffer.push(&obs.frame, &action, step.reward, step.success_now)?;
+            if let (Some(e), Some(m)) = (&entities, &masks) {
+                buffer.push_masks(e, m)?;
+            }
             obs = step.observation;
             if step.success_now {
                 let meta = EpisodeMeta {
@@ -315,6 +352,9 @@ fn spawn_workers(
             .arg(args.max_attempts.to_string())
             .arg("--worker")
             .arg(format!("{i}/{n}"));
+        if args.masks {
+            cmd.arg("--masks");
+        }
         children.push(
             cmd.spawn()
                 .with_context(|| format!("starting worker {i}"))?,

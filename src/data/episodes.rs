@@ -21,6 +21,12 @@
 //! | `next.success` | u8 | (T,) the simulator's success flag after action t |
 //! | `frame_index` | i64 | (T,) |
 //! | `timestamp` | f32 | (T,) seconds, `frame_index / fps` |
+//! | `observation.masks.<camera>` | u8 | (T, H, W) entity ids, 0 = background (only with `--masks`) |
+//!
+//! With masks, the header's `__metadata__["storm.masks"]` holds the episode's entity table
+//! ([`MaskEntity`]: id, the noun that names it, the simulator bodies grouped into it) and
+//! `meta/info.json` says how entities are formed ([`MasksInfo`]). The masks are a tensor of their
+//! own, apart from the images, so that how images are stored can change without touching them.
 //!
 //! and, in the safetensors header's `__metadata__["storm"]`, its [`EpisodeMeta`] as JSON (task,
 //! instruction, seed, shift and its drawn parameters), so every file describes itself and the
@@ -38,6 +44,8 @@ use crate::util::fs::atomic_write;
 
 pub const FORMAT: &str = "storm-episodes";
 pub const FORMAT_VERSION: u32 = 1;
+/// The header key of an episode's entity table.
+pub const MASKS_KEY: &str = "storm.masks";
 
 /// One camera image, upright RGB, row-major `(height, width, 3)`.
 #[derive(Debug, Clone, PartialEq)]
@@ -99,6 +107,31 @@ pub struct DatasetInfo {
     pub shift: String,
     pub cameras: Vec<String>,
     pub features: BTreeMap<String, Feature>,
+    /// Present when every episode records instance masks ([`DatasetInfo::with_masks`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub masks: Option<MasksInfo>,
+}
+
+/// How the instance masks of a dataset were made and grouped (`meta/info.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MasksInfo {
+    /// Where the ids come from, e.g. "mujoco segmentation rendering, body level".
+    pub source: String,
+    /// The grouping rule from bodies to entities; each episode lists its own entity table.
+    pub grouping: String,
+}
+
+/// One entity of an episode's instance masks: the pixels of `id` show one of `bodies`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct MaskEntity {
+    pub id: u8,
+    /// The noun an instruction would use: "robot arm", "table", "drawer", or the body's name.
+    pub name: String,
+    /// The simulator bodies whose geoms (and sites) are drawn as this entity.
+    pub bodies: Vec<String>,
+    /// How many geoms those bodies have.
+    #[serde(default)]
+    pub geoms: usize,
 }
 
 /// A LeRobot-style feature description.
@@ -167,7 +200,33 @@ impl DatasetInfo {
             shift: shift.into(),
             cameras: cameras.to_vec(),
             features,
+            masks: None,
         }
+    }
+}
+
+impl DatasetInfo {
+    /// Declare per-frame instance masks for every camera (`observation.masks.<camera>`), made as
+    /// `masks` says. A dataset has them in every episode or in none (the features are compared
+    /// when a collection resumes).
+    pub fn with_masks(mut self, masks: MasksInfo) -> Self {
+        let hw = self
+            .features
+            .get(&format!("observation.images.{}", self.cameras[0]))
+            .map(|f| (f.shape[0], f.shape[1]))
+            .unwrap_or((0, 0));
+        for c in &self.cameras {
+            self.features.insert(
+                format!("observation.masks.{c}"),
+                Feature {
+                    dtype: "uint8".into(),
+                    shape: vec![hw.0, hw.1],
+                    names: vec!["height".into(), "width".into()],
+                },
+            );
+        }
+        self.masks = Some(masks);
+        self
     }
 }
 
@@ -206,6 +265,10 @@ pub struct EpisodeBuffer {
     success: Vec<u8>,
     dims: Option<[usize; 4]>,
     len: usize,
+    /// Per camera, the (H·W) entity ids of every frame pushed with [`EpisodeBuffer::push_masks`].
+    masks: Vec<Vec<u8>>,
+    mask_frames: usize,
+    entities: Option<Vec<MaskEntity>>,
 }
 
 impl EpisodeBuffer {
@@ -281,6 +344,56 @@ impl EpisodeBuffer {
         self.rewards.push(reward);
         self.success.push(success as u8);
         self.len += 1;
+        Ok(())
+    }
+
+    /// The instance masks of the frame just pushed: one `(H·W)` entity-id image per camera, in
+    /// camera order, ids from `entities` (0 = background). Call once after every [`push`].
+    ///
+    /// [`push`]: EpisodeBuffer::push
+    pub fn push_masks(
+        &mut self,
+        entities: &[MaskEntity],
+        masks: &[Vec<u8>],
+    ) -> Result<(), EpisodeError> {
+        let index = self.len.saturating_sub(1);
+        let err = |message: String| EpisodeError::Frame { index, message };
+        if self.mask_frames + 1 != self.len {
+            return Err(err(format!(
+                "masks for {} frames after {} frames: push_masks follows each push",
+                self.mask_frames + 1,
+                self.len
+            )));
+        }
+        if self.entities.as_ref().is_some_and(|e| e.as_slice() != entities) {
+            return Err(err("the entity table changed within an episode".into()));
+        }
+        let (h, w) = self.image_hw.unwrap_or((0, 0));
+        if masks.len() != self.cameras.len() {
+            return Err(err(format!(
+                "{} mask images for {} cameras",
+                masks.len(),
+                self.cameras.len()
+            )));
+        }
+        let max = entities.iter().map(|e| e.id).max().unwrap_or(0);
+        // Everything is checked before anything is recorded, so a refused frame leaves no trace.
+        for m in masks {
+            if m.len() != h * w {
+                return Err(err(format!("mask of {} pixels, images are {h}x{w}", m.len())));
+            }
+            if let Some(bad) = m.iter().find(|&&v| v > max) {
+                return Err(err(format!("entity id {bad} not in the entity table")));
+            }
+        }
+        if self.masks.is_empty() {
+            self.masks = vec![Vec::new(); masks.len()];
+        }
+        for (buf, m) in self.masks.iter_mut().zip(masks) {
+            buf.extend_from_slice(m);
+        }
+        self.entities.get_or_insert_with(|| entities.to_vec());
+        self.mask_frames += 1;
         Ok(())
     }
 }
@@ -391,6 +504,17 @@ impl EpisodeWriter {
                 ),
             });
         }
+        let want_masks = self.info.masks.is_some();
+        if want_masks != buffer.entities.is_some() || (want_masks && buffer.mask_frames != t) {
+            return Err(EpisodeError::Format {
+                path,
+                message: format!(
+                    "the dataset {} instance masks; this episode has masks for {} of {t} frames",
+                    if want_masks { "records" } else { "records no" },
+                    buffer.mask_frames
+                ),
+            });
+        }
         meta.length = t;
         meta.success_step = buffer.first_success();
         let fps = self.info.fps;
@@ -462,10 +586,26 @@ impl EpisodeWriter {
             vec![t],
             le_bytes(&timestamp, f32::to_le_bytes),
         );
-        let header = HashMap::from([(
+        for (cam, data) in buffer.cameras.iter().zip(&buffer.masks) {
+            tensors.push((
+                format!("observation.masks.{cam}"),
+                Raw {
+                    dtype: Dtype::U8,
+                    shape: vec![t, h, w],
+                    data: data.as_slice().into(),
+                },
+            ));
+        }
+        let mut header = HashMap::from([(
             "storm".to_string(),
             serde_json::to_string(&meta).expect("meta serialises"),
         )]);
+        if let Some(e) = &buffer.entities {
+            header.insert(
+                MASKS_KEY.to_string(),
+                serde_json::to_string(e).expect("entities serialise"),
+            );
+        }
         let bytes = safetensors::tensor::serialize(tensors, Some(header)).map_err(|e| {
             EpisodeError::Format {
                 path: path.clone(),
@@ -561,8 +701,8 @@ fn write_json<T: Serialize>(path: &Path, v: &T) -> Result<(), EpisodeError> {
     })
 }
 
-/// The `storm` metadata of an episode file, read from its header alone.
-pub fn read_episode_meta(path: &Path) -> Result<EpisodeMeta, EpisodeError> {
+/// The `__metadata__` map of an episode file's safetensors header, read from the header alone.
+fn read_header_metadata(path: &Path) -> Result<serde_json::Value, EpisodeError> {
     let fmt = |message: String| EpisodeError::Format {
         path: path.into(),
         message,
@@ -582,12 +722,38 @@ pub fn read_episode_meta(path: &Path) -> Result<EpisodeMeta, EpisodeError> {
     f.read_exact(&mut header).map_err(io)?;
     let header: serde_json::Value =
         serde_json::from_slice(&header).map_err(|e| fmt(e.to_string()))?;
-    let meta = header
+    Ok(header
         .get("__metadata__")
-        .and_then(|m| m.get("storm"))
+        .cloned()
+        .unwrap_or(serde_json::Value::Null))
+}
+
+/// The `storm` metadata of an episode file, read from its header alone.
+pub fn read_episode_meta(path: &Path) -> Result<EpisodeMeta, EpisodeError> {
+    let fmt = |message: String| EpisodeError::Format {
+        path: path.into(),
+        message,
+    };
+    let m = read_header_metadata(path)?;
+    let meta = m
+        .get("storm")
         .and_then(|m| m.as_str())
         .ok_or_else(|| fmt("no storm metadata in the safetensors header".into()))?;
     serde_json::from_str(meta).map_err(|e| fmt(format!("storm metadata: {e}")))
+}
+
+/// The entity table of an episode file's instance masks (None: it has no masks).
+pub fn read_mask_entities(path: &Path) -> Result<Option<Vec<MaskEntity>>, EpisodeError> {
+    let m = read_header_metadata(path)?;
+    m.get(MASKS_KEY)
+        .and_then(|m| m.as_str())
+        .map(|s| {
+            serde_json::from_str(s).map_err(|e| EpisodeError::Format {
+                path: path.into(),
+                message: format!("{MASKS_KEY} metadata: {e}"),
+            })
+        })
+        .transpose()
 }
 
 /// Every complete episode file under `root/data`, ordered by task then slot. Temporary files of
@@ -666,6 +832,10 @@ impl Episode {
             message: format!("episode has no tensor `{name}`"),
         })
     }
+    /// `(T, H, W)` u8 entity ids of `camera` (datasets collected with masks).
+    pub fn masks(&self, camera: &str) -> Result<&Tensor, EpisodeError> {
+        self.tensor(&format!("observation.masks.{camera}"))
+    }
     /// `(T, H, W, 3)` u8 frames of `camera`.
     pub fn images(&self, camera: &str) -> Result<&Tensor, EpisodeError> {
         self.tensor(&format!("observation.images.{camera}"))
@@ -719,6 +889,11 @@ impl EpisodeStore {
 
     pub fn is_empty(&self) -> bool {
         self.entries.is_empty()
+    }
+
+    /// The file of episode `i` (index order).
+    pub fn path(&self, i: usize) -> Option<PathBuf> {
+        self.entries.get(i).map(|e| self.root.join(&e.file))
     }
 
     /// Load episode `i` (index order) onto the CPU.
@@ -842,6 +1017,47 @@ mod tests {
             success_step: None,
             policy: "test".into(),
         }
+    }
+
+    #[test]
+    fn masks_round_trip_with_their_entity_table_and_are_all_or_nothing() {
+        let root = std::env::temp_dir().join(format!("storm-episode-masks-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let minfo = MasksInfo {
+            source: "test".into(),
+            grouping: "test".into(),
+        };
+        let w = EpisodeWriter::create_or_open(&root, info().with_masks(minfo)).unwrap();
+        let ents = vec![MaskEntity {
+            id: 1,
+            name: "robot arm".into(),
+            bodies: vec!["link".into()],
+            geoms: 2,
+        }];
+        let mut b = EpisodeBuffer::new();
+        for t in 0..2 {
+            b.push(&frame(t), &[0.0; 4], 0.0, t == 1).unwrap();
+            // Too many pixels, then an id outside the table: refused, nothing recorded.
+            assert!(b.push_masks(&ents, &[vec![0; 7]]).is_err());
+            assert!(b.push_masks(&ents, &[vec![2; 6]]).is_err());
+            b.push_masks(&ents, &[vec![0, 1, 1, 0, 0, t as u8]]).unwrap();
+        }
+        let path = w.write(&b, meta(0)).unwrap();
+        assert_eq!(read_mask_entities(&path).unwrap().unwrap(), ents);
+        w.write_index().unwrap();
+        let store = EpisodeStore::open(&root).unwrap();
+        assert!(store.info.masks.is_some());
+        let ep = store.load(0).unwrap();
+        let m = ep.masks("cam").unwrap();
+        assert_eq!(m.dims(), &[2, 2, 3]);
+        let v: Vec<u8> = m.flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(v, vec![0, 1, 1, 0, 0, 0, 0, 1, 1, 0, 0, 1]);
+        // An episode without masks does not go into a dataset that records them.
+        let mut plain = EpisodeBuffer::new();
+        plain.push(&frame(0), &[0.0; 4], 0.0, true).unwrap();
+        let e = w.write(&plain, meta(1)).unwrap_err().to_string();
+        assert!(e.contains("records instance masks"), "{e}");
+        std::fs::remove_dir_all(&root).unwrap();
     }
 
     #[test]

@@ -73,7 +73,7 @@ pub(crate) struct PyEnv {
 }
 
 /// `json.dumps(x)` parsed: the simplest faithful way to bring a Python dict across.
-fn to_json(
+pub(crate) fn to_json(
     py: Python<'_>,
     x: &Bound<'_, PyAny>,
     what: &str,

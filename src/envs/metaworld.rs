@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
 
-use numpy::PyReadonlyArray1;
+use numpy::{PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -22,6 +22,7 @@ use super::bridge::PyEnv;
 use super::python::{import, py_error, with_gil};
 use super::render::{Orientation, RenderConfig};
 use super::EnvError;
+use crate::data::episodes::MaskEntity;
 
 /// MetaWorld's `max_path_length`: a 501st step raises inside MetaWorld.
 pub const MAX_HORIZON: usize = 500;
@@ -173,6 +174,49 @@ impl MetaWorld {
                 .extract::<PyReadonlyArray1<f32>>()
                 .map_err(|e| py_error(py, e, "reading the expert's action", task))?;
             Ok(a.as_array().to_vec())
+        })
+    }
+}
+
+impl MetaWorld {
+    /// The entity table of this task's instance masks (`storm_envs.render.entity_table`).
+    pub fn mask_entities(&self) -> Result<Vec<MaskEntity>, EnvError> {
+        with_gil(|py| {
+            let task = &self.cfg.task;
+            let e = self
+                .env
+                .obj()
+                .bind(py)
+                .call_method0("mask_entities")
+                .map_err(|e| py_error(py, e, "grouping bodies into entities", Some(task)))?;
+            let v = super::bridge::to_json(py, &e, "reading the entity table", task)?;
+            serde_json::from_value(v).map_err(|e| EnvError::Invalid {
+                what: "entity table",
+                value: task.clone(),
+                message: e.to_string(),
+            })
+        })
+    }
+
+    /// Instance masks of the current state: per camera, upright `(H·W)` entity ids (0 =
+    /// background), rendered with MuJoCo's segmentation mode (~15-40 ms per 224² camera here).
+    pub fn masks(&self) -> Result<Vec<Vec<u8>>, EnvError> {
+        self.env.require_episode()?;
+        with_gil(|py| {
+            let task = Some(self.cfg.task.as_str());
+            let list = self
+                .env
+                .obj()
+                .bind(py)
+                .call_method0("masks")
+                .map_err(|e| py_error(py, e, "rendering instance masks", task))?;
+            let list: Vec<PyReadonlyArray2<u8>> = list
+                .extract()
+                .map_err(|e| py_error(py, e, "reading instance masks", task))?;
+            Ok(list
+                .iter()
+                .map(|a| a.as_array().iter().copied().collect())
+                .collect())
         })
     }
 }
