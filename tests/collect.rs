@@ -313,3 +313,194 @@ fn rollout_counts_expert_successes_and_logs_every_episode() {
     assert_eq!(store.load(1).unwrap().actions().unwrap().dims(), &[5, 4]);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `collect --masks` on a real drawer-open episode: the masks line up with the frames (the arm's
+/// pixels are the Sawyer's red), follow the arm as it moves, carry their entity table, and
+/// `discover --dataset episodes` scores them, conditioned on the instruction's nouns.
+#[test]
+fn instance_masks_are_recorded_and_scored_by_discover() {
+    let out = tmp("masks");
+    let o = storm()
+        .args([
+            "collect",
+            "--tasks",
+            "drawer-open-v3",
+            "--episodes",
+            "1",
+            "--size",
+            "112",
+        ])
+        .arg("--masks")
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    ok(&o);
+    let store = EpisodeStore::open(&out).unwrap();
+    assert!(store.info.masks.is_some());
+    assert!(store
+        .info
+        .features
+        .contains_key("observation.masks.corner4"));
+    let path = store.path(0).unwrap();
+    let ents = storm::data::episodes::read_mask_entities(&path)
+        .unwrap()
+        .unwrap();
+    let id = |name: &str| {
+        ents.iter()
+            .find(|e| e.name == name)
+            .unwrap_or_else(|| panic!("no entity `{name}` in {ents:?}"))
+            .id
+    };
+    let (arm, drawer, table) = (id("robot arm"), id("drawer"), id("table"));
+    assert!(ents[0].bodies.iter().any(|b| b == "rightclaw"));
+    let ep = store.load(0).unwrap();
+    let masks = ep.masks("corner4").unwrap();
+    let (t, h, w) = masks.dims3().unwrap();
+    assert_eq!((h, w), (112, 112));
+    let ids: Vec<u8> = masks.flatten_all().unwrap().to_vec1().unwrap();
+    let rgb: Vec<u8> = ep
+        .images("corner4")
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let n = h * w;
+    for f in [0, t - 1] {
+        let frame = &ids[f * n..(f + 1) * n];
+        for e in [arm, drawer, table] {
+            assert!(frame.contains(&e), "frame {f}: entity {e} not visible");
+        }
+        // The Sawyer is red: where the mask says "robot arm", red dominates green.
+        let (mut r, mut g, mut c) = (0f64, 0f64, 0f64);
+        for (p, &v) in frame.iter().enumerate() {
+            if v == arm {
+                r += rgb[(f * n + p) * 3] as f64;
+                g += rgb[(f * n + p) * 3 + 1] as f64;
+                c += 1.0;
+            }
+        }
+        assert!(
+            r / c > g / c + 40.0,
+            "frame {f}: arm pixels R {} G {}",
+            r / c,
+            g / c
+        );
+    }
+    let arm_px =
+        |f: usize| -> Vec<bool> { ids[f * n..(f + 1) * n].iter().map(|&v| v == arm).collect() };
+    let moved = arm_px(0)
+        .iter()
+        .zip(arm_px(t - 1))
+        .filter(|(a, b)| **a != *b)
+        .count();
+    assert!(
+        moved > 50,
+        "the arm's mask did not follow the arm ({moved} pixels changed)"
+    );
+
+    // A dataset with masks is not extended without them.
+    let o = storm()
+        .args([
+            "collect",
+            "--tasks",
+            "drawer-open-v3",
+            "--episodes",
+            "2",
+            "--size",
+            "112",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("different features"));
+
+    // An untrained module (0 steps) is enough to check the scoring path end to end.
+    let synth = out.join("synth");
+    let run = out.join("run");
+    let s = |p: &Path| p.display().to_string();
+    let (good, _, err) = common::storm(&[
+        "synth",
+        "--out",
+        &s(&synth),
+        "--images",
+        "60",
+        "--size",
+        "128",
+    ]);
+    assert!(good, "{err}");
+    let o = storm()
+        .args([
+            "pretrain",
+            "--config",
+            "configs/pretrain-cpu.toml",
+            "--quiet",
+            "--steps",
+            "0",
+        ])
+        .args(["--data", &s(&synth), "--out", &s(&run)])
+        .env("STORM_CACHE", out.join("cache"))
+        .output()
+        .unwrap();
+    ok(&o);
+    let report = out.join("disc.json");
+    let (good, stdout, err) = common::storm(&[
+        "discover",
+        "--checkpoint",
+        &s(&run),
+        "--dataset",
+        "episodes",
+        "--root",
+        &s(&out),
+        "--out",
+        &s(&report),
+        "--frame-stride",
+        "20",
+        "--overlays",
+        "1",
+    ]);
+    assert!(good, "{err}");
+    assert!(stdout.contains("\"robot arm\" binding hits"), "{stdout}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    let frames = t.div_ceil(20);
+    assert_eq!(j["counts"]["images"], frames);
+    assert_eq!(j["robot_arm_conditioned"], frames);
+    assert_eq!(
+        j["episodes"]["nouns"]["drawer-open-v3"],
+        serde_json::json!(["drawer", "robot arm"])
+    );
+    for key in [
+        "fg_ari",
+        "mbo_instance",
+        "binding_hits",
+        "robot_arm_binding_hits",
+    ] {
+        let v = j[key]
+            .as_f64()
+            .unwrap_or_else(|| panic!("{key} missing: {j}"));
+        assert!((0.0..=1.0).contains(&v), "{key} = {v}");
+    }
+
+    // Episodes without masks: one clear error.
+    let plain = tmp("no-masks");
+    ok(&collect(&plain, &["--episodes", "1"]));
+    let (good, _, err) = common::storm(&[
+        "discover",
+        "--checkpoint",
+        &s(&run),
+        "--dataset",
+        "episodes",
+        "--root",
+        &s(&plain),
+        "--out",
+        &s(&out.join("x.json")),
+    ]);
+    assert!(!good);
+    assert!(err.contains("without instance masks"), "{err}");
+    let _ = std::fs::remove_dir_all(&out);
+    let _ = std::fs::remove_dir_all(&plain);
+}

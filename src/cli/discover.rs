@@ -1,24 +1,31 @@
 //! `storm discover`: object discovery with a trained module on COCO, VOC or VG-COCO, scored as
 //! the published tables are (FG-ARI, mBO^i, mBO^c, CorLoc, and binding hits where slots are
-//! conditioned), with a Markdown table and PNG overlays.
+//! conditioned), with a Markdown table and PNG overlays; or on the policy's own frames
+//! (`--dataset episodes`, collected with `storm collect --masks`), conditioned on the
+//! instruction's nouns + "robot arm" as the policy is, with the robot arm's binding on its own.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
-use anyhow::{anyhow, Result};
+use anyhow::{anyhow, bail, Result};
 use candle_core::Device;
 
+use crate::data::episodes::{episode_records, read_mask_entities, EpisodeStore};
 use crate::data::{Dataset, Format, ImageRecord};
 use crate::eval::discovery::{
-    input_preprocess, overlay, save_overlay, score_batch, DiscoveryConfig, MaskSource, Protocol,
+    bind_nouns, input_preprocess, noun_init, overlay, predict_masks, save_overlay, score_batch,
+    score_masks, DiscoveryConfig, MaskSource, Protocol,
 };
 use crate::eval::{MetricAccumulator, MetricConfig, MetricsReport};
 use crate::pipeline::{load_module, BackboneOverrides, FrozenModels};
+use crate::slots::StormModule;
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 pub enum DatasetArg {
     Coco,
     Voc,
     Vgcoco,
+    /// A `storm collect --masks` dataset: its frames and their simulator instance masks.
+    Episodes,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -71,6 +78,12 @@ pub struct Args {
     pub limit: Option<usize>,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Episodes: every N-th frame of each episode is scored.
+    #[arg(long, default_value_t = 10)]
+    pub frame_stride: usize,
+    /// Episodes: the camera (default: the dataset's first).
+    #[arg(long)]
+    pub camera: Option<String>,
     #[command(flatten)]
     pub backbones: BackboneArgs,
 }
@@ -100,18 +113,8 @@ impl BackboneArgs {
     }
 }
 
-pub fn run(args: Args, device: &Device) -> Result<()> {
-    let (module, _map, info) = load_module(&args.checkpoint, device).map_err(|e| anyhow!("{e}"))?;
-    let models = FrozenModels::load_for(&info, &args.backbones.overrides(), device)
-        .map_err(|e| anyhow!("{e}"))?;
-    let format = match args.dataset {
-        DatasetArg::Coco => Format::Coco,
-        DatasetArg::Voc => Format::Voc,
-        DatasetArg::Vgcoco => Format::VgCoco,
-    };
-    let ds = Dataset::open(format, &args.root, args.ann.as_deref())?;
-    let n = args.limit.map_or(ds.len(), |l| l.min(ds.len()));
-    let cfg = DiscoveryConfig {
+fn discovery_config(args: &Args) -> DiscoveryConfig {
+    DiscoveryConfig {
         masks: match args.masks {
             MasksArg::Decoder => MaskSource::Decoder,
             MasksArg::SlotAttention => MaskSource::SlotAttention,
@@ -127,7 +130,31 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             ari_min_objects: args.ari_min_objects,
             ..MetricConfig::default()
         },
+    }
+}
+
+pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
+    let (module, _map, info) = load_module(&args.checkpoint, device).map_err(|e| anyhow!("{e}"))?;
+    let models = FrozenModels::load_for(&info, &args.backbones.overrides(), device)
+        .map_err(|e| anyhow!("{e}"))?;
+    let format = match args.dataset {
+        DatasetArg::Coco => Format::Coco,
+        DatasetArg::Voc => Format::Voc,
+        DatasetArg::Vgcoco => Format::VgCoco,
+        DatasetArg::Episodes => {
+            return run_episodes(
+                &args,
+                &module,
+                &models,
+                info.models.image_size,
+                device,
+                venv,
+            )
+        }
     };
+    let ds = Dataset::open(format, &args.root, args.ann.as_deref())?;
+    let n = args.limit.map_or(ds.len(), |l| l.min(ds.len()));
+    let cfg = discovery_config(&args);
     let pre = input_preprocess(&models, cfg.protocol, info.models.image_size);
     let mut acc = MetricAccumulator::new(cfg.metric);
     let stem = args.out.with_extension("");
@@ -178,6 +205,165 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
         "wrote {} ({} images), overlays in {}",
         args.out.display(),
         n,
+        overlay_dir.display()
+    );
+    Ok(())
+}
+
+/// `--dataset episodes`: every `--frame-stride`-th frame of each episode, its slots conditioned on
+/// the episode instruction's nouns + "robot arm" (at most K; "robot arm" always kept), each noun
+/// bound to the entity it names for binding hits. The robot arm's binding is also scored alone
+/// (`robot_arm_binding_hits`): does the slot conditioned on "robot arm" cover the arm?
+fn run_episodes(
+    args: &Args,
+    module: &StormModule,
+    models: &FrozenModels,
+    image_size: usize,
+    device: &Device,
+    venv: Option<&Path>,
+) -> Result<()> {
+    use crate::envs::nouns::{nouns, ROBOT};
+    let store = EpisodeStore::open(&args.root)?;
+    if store.info.masks.is_none() {
+        bail!(
+            "{}: the episodes were recorded without instance masks; collect them with `storm collect --masks`",
+            args.root.display()
+        );
+    }
+    let camera = args
+        .camera
+        .clone()
+        .unwrap_or_else(|| store.info.cameras[0].clone());
+    if !store.info.cameras.contains(&camera) {
+        bail!(
+            "{}: no camera `{camera}`; it has {}",
+            args.root.display(),
+            store.info.cameras.join(", ")
+        );
+    }
+    crate::envs::python::start(venv)?;
+    let cfg = discovery_config(args);
+    let k = module.cfg.num_slots;
+    let pre = input_preprocess(models, cfg.protocol, image_size);
+    let mut acc = MetricAccumulator::new(cfg.metric);
+    let mut acc_robot = MetricAccumulator::new(cfg.metric);
+    let stem = args.out.with_extension("");
+    let overlay_dir = PathBuf::from(format!("{}-overlays", stem.display()));
+    let limit = args.limit.unwrap_or(usize::MAX);
+    let mut scored = 0usize;
+    let mut conditioning = serde_json::Map::new();
+    for i in 0..store.len() {
+        if scored >= limit {
+            break;
+        }
+        let path = store.path(i).expect("index in range");
+        let entities = read_mask_entities(&path)?.ok_or_else(|| {
+            anyhow!(
+                "{}: no entity table (storm.masks) in the header",
+                path.display()
+            )
+        })?;
+        let ep = store.load(i)?;
+        let mut words = if cfg.condition {
+            nouns(&ep.meta.instruction)?
+        } else {
+            Vec::new()
+        };
+        if words.len() > k {
+            // Keep the first K-1 nouns of the instruction and the robot arm, always last.
+            words.truncate(k - 1);
+            words.push(ROBOT.to_string());
+        }
+        conditioning.insert(ep.meta.task.clone(), serde_json::json!(words));
+        let mut recs = episode_records(&ep, &entities, &camera, args.frame_stride)?;
+        recs.truncate(limit - scored);
+        for chunk in recs.chunks(args.batch.max(1)) {
+            let refs: Vec<&ImageRecord> = chunk.iter().collect();
+            let images: Vec<_> = chunk.iter().map(|r| &r.image).collect();
+            let feats = models
+                .dinov2_features_with(&pre, &images, device)
+                .map_err(|e| anyhow!("{e}"))?;
+            let init = noun_init(models, &vec![words.clone(); chunk.len()], k, device)
+                .map_err(|e| anyhow!("{e}"))?;
+            let (masks, shape) =
+                predict_masks(module, models, &feats, &init, &cfg).map_err(|e| anyhow!("{e}"))?;
+            let selected: Vec<Vec<i64>> = chunk
+                .iter()
+                .map(|r| {
+                    let mut s = bind_nouns(&words, &r.names);
+                    s.resize(k, -1);
+                    s
+                })
+                .collect();
+            let robot: Vec<Vec<i64>> = selected
+                .iter()
+                .map(|s| {
+                    s.iter()
+                        .enumerate()
+                        .map(|(j, &v)| {
+                            if words.get(j).map(String::as_str) == Some(ROBOT) {
+                                v
+                            } else {
+                                -1
+                            }
+                        })
+                        .collect()
+                })
+                .collect();
+            let sel = cfg.condition.then_some(selected.as_slice());
+            score_masks(&masks, &shape, &refs, sel, &cfg, &mut acc).map_err(|e| anyhow!("{e}"))?;
+            let sel = cfg.condition.then_some(robot.as_slice());
+            score_masks(&masks, &shape, &refs, sel, &cfg, &mut acc_robot)
+                .map_err(|e| anyhow!("{e}"))?;
+            let per = shape[1] * shape[2] * shape[3];
+            for (j, rec) in chunk.iter().enumerate() {
+                let idx = scored + j;
+                if idx < args.overlays {
+                    let img = overlay(
+                        &rec.image,
+                        &masks[j * per..(j + 1) * per],
+                        shape[1],
+                        (shape[2], shape[3]),
+                        rec.image.height.min(224),
+                        device,
+                    )
+                    .map_err(|e| anyhow!("{e}"))?;
+                    save_overlay(&overlay_dir, idx, &rec.id, &img).map_err(|e| anyhow!("{e}"))?;
+                }
+            }
+            scored += chunk.len();
+        }
+    }
+    if scored == 0 {
+        bail!("{}: no frames to score", args.root.display());
+    }
+    let report = MetricsReport::new(&acc);
+    let robot = MetricsReport::new(&acc_robot);
+    let mut json = serde_json::to_value(&report)?;
+    json["robot_arm_binding_hits"] = serde_json::json!(robot.binding_hits);
+    json["robot_arm_conditioned"] = serde_json::json!(robot.counts.conditioned_slots);
+    json["episodes"] = serde_json::json!({
+        "root": args.root.display().to_string(),
+        "camera": camera,
+        "frame_stride": args.frame_stride,
+        "frames": scored,
+        "nouns": conditioning,
+    });
+    crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    let name = format!("STORM ({})", args.checkpoint.display());
+    let mut md = report.markdown(&name);
+    if let Some(h) = robot.binding_hits {
+        md.push_str(&format!(
+            "\n\"robot arm\" binding hits: {:.1}% of {} frames\n",
+            100.0 * h,
+            robot.counts.conditioned_slots.unwrap_or(0)
+        ));
+    }
+    crate::util::fs::atomic_write(&stem.with_extension("md"), md.as_bytes())?;
+    print!("{md}");
+    println!(
+        "wrote {} ({scored} frames), overlays in {}",
+        args.out.display(),
         overlay_dir.display()
     );
     Ok(())

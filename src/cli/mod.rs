@@ -89,7 +89,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Synth(a) => synth::run(a),
         Command::Pretrain(a) => pretrain::run(a, &device),
         Command::Cache(a) => cache::run(a, &device),
-        Command::Discover(a) => discover::run(a, &device),
+        Command::Discover(a) => discover::run(a, &device, cli.python_venv.as_deref()),
         Command::Collect(a) => collect::run(a, cli.python_venv.as_deref()),
         Command::Rollout(a) => rollout::run(a, cli.python_venv.as_deref()),
         Command::Tasks(a) => rollout::run_tasks(a, cli.python_venv.as_deref()),

@@ -365,7 +365,11 @@ impl EpisodeBuffer {
                 self.len
             )));
         }
-        if self.entities.as_ref().is_some_and(|e| e.as_slice() != entities) {
+        if self
+            .entities
+            .as_ref()
+            .is_some_and(|e| e.as_slice() != entities)
+        {
             return Err(err("the entity table changed within an episode".into()));
         }
         let (h, w) = self.image_hw.unwrap_or((0, 0));
@@ -380,7 +384,10 @@ impl EpisodeBuffer {
         // Everything is checked before anything is recorded, so a refused frame leaves no trace.
         for m in masks {
             if m.len() != h * w {
-                return Err(err(format!("mask of {} pixels, images are {h}x{w}", m.len())));
+                return Err(err(format!(
+                    "mask of {} pixels, images are {h}x{w}",
+                    m.len()
+                )));
             }
             if let Some(bad) = m.iter().find(|&&v| v > max) {
                 return Err(err(format!("entity id {bad} not in the entity table")));
@@ -848,6 +855,73 @@ impl Episode {
     }
 }
 
+/// Object-discovery records of an episode's frames `0, stride, 2·stride, …` of `camera`: the
+/// frame, one binary mask per entity visible in it (class id = entity id, name = the entity's
+/// noun), nothing ignored. Needs an episode recorded with masks and its entity table.
+pub fn episode_records(
+    ep: &Episode,
+    entities: &[MaskEntity],
+    camera: &str,
+    stride: usize,
+) -> Result<Vec<super::ImageRecord>, EpisodeError> {
+    let fmt = |message: String| EpisodeError::Format {
+        path: PathBuf::from(format!("{} episode {}", ep.meta.task, ep.meta.slot)),
+        message,
+    };
+    let images = ep.images(camera)?;
+    let masks = ep.masks(camera)?;
+    let (t, h, w, _) = images.dims4().map_err(|e| fmt(format!("images: {e}")))?;
+    if masks.dims() != [t, h, w] {
+        return Err(fmt(format!(
+            "masks {:?} do not match images {:?}",
+            masks.dims(),
+            images.dims()
+        )));
+    }
+    let rgb: Vec<u8> = images
+        .flatten_all()
+        .and_then(|x| x.to_vec1())
+        .map_err(|e| fmt(e.to_string()))?;
+    let ids: Vec<u8> = masks
+        .flatten_all()
+        .and_then(|x| x.to_vec1())
+        .map_err(|e| fmt(e.to_string()))?;
+    let n = h * w;
+    let mut out = Vec::new();
+    for f in (0..t).step_by(stride.max(1)) {
+        let frame_ids = &ids[f * n..(f + 1) * n];
+        let mut rec_masks = Vec::new();
+        let (mut class_ids, mut names) = (Vec::new(), Vec::new());
+        for e in entities {
+            let data: Vec<u8> = frame_ids.iter().map(|&v| (v == e.id) as u8).collect();
+            // An entity out of view is no ground-truth object of this frame (it would count as
+            // an object every slot misses).
+            if data.iter().any(|&v| v != 0) {
+                rec_masks.push(super::Mask {
+                    height: h,
+                    width: w,
+                    data,
+                });
+                class_ids.push(e.id as u32);
+                names.push(e.name.clone());
+            }
+        }
+        out.push(super::ImageRecord {
+            id: format!("{}/ep{}/t{f}", ep.meta.task, ep.meta.slot),
+            image: super::image::RgbImage {
+                width: w,
+                height: h,
+                data: rgb[f * n * 3..(f + 1) * n * 3].to_vec(),
+            },
+            masks: rec_masks,
+            class_ids,
+            names,
+            ignore: super::Mask::zeros(h, w),
+        });
+    }
+    Ok(out)
+}
+
 /// Read access to a dataset folder.
 pub struct EpisodeStore {
     root: PathBuf,
@@ -1040,7 +1114,8 @@ mod tests {
             // Too many pixels, then an id outside the table: refused, nothing recorded.
             assert!(b.push_masks(&ents, &[vec![0; 7]]).is_err());
             assert!(b.push_masks(&ents, &[vec![2; 6]]).is_err());
-            b.push_masks(&ents, &[vec![0, 1, 1, 0, 0, t as u8]]).unwrap();
+            b.push_masks(&ents, &[vec![0, 1, 1, 0, 0, t as u8]])
+                .unwrap();
         }
         let path = w.write(&b, meta(0)).unwrap();
         assert_eq!(read_mask_entities(&path).unwrap().unwrap(), ents);
@@ -1052,6 +1127,11 @@ mod tests {
         assert_eq!(m.dims(), &[2, 2, 3]);
         let v: Vec<u8> = m.flatten_all().unwrap().to_vec1().unwrap();
         assert_eq!(v, vec![0, 1, 1, 0, 0, 0, 0, 1, 1, 0, 0, 1]);
+        let recs = episode_records(&ep, &ents, "cam", 1).unwrap();
+        assert_eq!(recs.len(), 2);
+        assert_eq!(recs[1].names, vec!["robot arm".to_string()]);
+        assert_eq!(recs[1].masks[0].data, vec![0, 1, 1, 0, 0, 1]);
+        assert_eq!(recs[1].image.data, vec![1u8; 18]);
         // An episode without masks does not go into a dataset that records them.
         let mut plain = EpisodeBuffer::new();
         plain.push(&frame(0), &[0.0; 4], 0.0, true).unwrap();

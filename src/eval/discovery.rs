@@ -224,9 +224,36 @@ pub fn score_batch(
         first_index,
         device,
     )?;
+    let (data, shape) = predict_masks(module, models, features, &init, cfg)?;
+    let selected = cfg.condition.then_some(selected.as_slice());
+    score_masks(&data, &shape, records, selected, cfg, acc)?;
+    Ok((data, shape))
+}
+
+/// The module's soft masks `(B, K, g_h, g_w)` on `features` with slots initialised by `init`.
+pub fn predict_masks(
+    module: &StormModule,
+    models: &FrozenModels,
+    features: &Tensor,
+    init: &SlotInit,
+    cfg: &DiscoveryConfig,
+) -> Result<(Vec<f32>, Vec<usize>)> {
     let mut noise = Rng::stream(cfg.seed, "discovery-noise");
-    let out = module.forward(features, &init, &mut noise)?;
-    let (data, shape) = soft_masks(&out, cfg.masks, models.grid)?;
+    let out = module.forward(features, init, &mut noise)?;
+    soft_masks(&out, cfg.masks, models.grid)
+}
+
+/// Score soft masks `data` of `shape` `(B, K, g_h, g_w)` against `records`' ground truth.
+/// `selected[i][k]` is the GT instance slot k of image i was conditioned on (-1: none), for
+/// binding hits; `None` scores without them.
+pub fn score_masks(
+    data: &[f32],
+    shape: &[usize],
+    records: &[&ImageRecord],
+    selected: Option<&[Vec<i64>]>,
+    cfg: &DiscoveryConfig,
+    acc: &mut MetricAccumulator,
+) -> Result<()> {
     let per = shape[1] * shape[2] * shape[3];
     // GT sizes differ between images under the full protocol, so each image is its own batch;
     // the accumulator's result does not depend on how images are batched.
@@ -246,15 +273,63 @@ pub fn score_batch(
             &[1, c],
             Some((&gt.ignore, &ignore_shape)),
         )?;
-        let sel = &selected[i];
-        let g = if cfg.condition {
-            g.with_selected(sel, &[1, sel.len()])?
-        } else {
-            g
+        let g = match selected {
+            Some(sel) => g.with_selected(&sel[i], &[1, sel[i].len()])?,
+            None => g,
         };
         acc.update(&masks, &g)?;
     }
-    Ok((data, shape))
+    Ok(())
+}
+
+/// Lower case, `_` as a space: body names (`coffee_machine`) and nouns compare as words.
+fn normalise(s: &str) -> String {
+    s.trim().to_lowercase().replace('_', " ")
+}
+
+/// Bind each noun to the GT instance it names (index into `names`, -1 if none): the same words,
+/// or the noun's head word (its last) equal to the instance's name ("red bin" names "bin"). An
+/// instance is bound to one noun at most, the first that names it.
+pub fn bind_nouns(nouns: &[String], names: &[String]) -> Vec<i64> {
+    let names: Vec<String> = names.iter().map(|n| normalise(n)).collect();
+    let mut taken = vec![false; names.len()];
+    nouns
+        .iter()
+        .map(|noun| {
+            let noun = normalise(noun);
+            let head = noun.rsplit(' ').next().unwrap_or("").to_string();
+            let hit = (0..names.len())
+                .find(|&j| !taken[j] && names[j] == noun)
+                .or_else(|| (0..names.len()).find(|&j| !taken[j] && names[j] == head));
+            match hit {
+                Some(j) => {
+                    taken[j] = true;
+                    j as i64
+                }
+                None => -1,
+            }
+        })
+        .collect()
+}
+
+/// Slot initialisation from given nouns per image (an instruction's, at most K each).
+pub fn noun_init(
+    models: &FrozenModels,
+    nouns: &[Vec<String>],
+    k: usize,
+    device: &Device,
+) -> Result<SlotInit> {
+    Ok(SlotInit::from_nouns(
+        nouns,
+        k,
+        models.widths().2,
+        |names| {
+            models
+                .text_embeddings(names)
+                .map_err(|e| candle_core::Error::Msg(e.to_string()))
+        },
+        device,
+    )?)
 }
 
 const PALETTE: [[u8; 3]; 12] = [
@@ -336,6 +411,20 @@ pub fn save_overlay(dir: &Path, index: usize, id: &str, img: &RgbImage) -> Resul
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn nouns_bind_to_the_instances_they_name() {
+        let names: Vec<String> = ["table", "robot arm", "coffee_machine", "bin", "bin"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        let nouns: Vec<String> = ["coffee machine", "red bin", "blue bin", "goal", "robot arm"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        assert_eq!(bind_nouns(&nouns, &names), vec![2, 3, 4, -1, 1]);
+        assert_eq!(bind_nouns(&nouns, &[]), vec![-1; 5]);
+    }
 
     #[test]
     fn gt_center_crop_geometry() {
