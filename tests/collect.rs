@@ -485,6 +485,31 @@ fn instance_masks_are_recorded_and_scored_by_discover() {
         assert!((0.0..=1.0).contains(&v), "{key} = {v}");
     }
 
+    // `rollout --out --masks` records them too.
+    let ro = out.join("rollout");
+    let (good, _, err) = common::storm(&[
+        "rollout",
+        "--task",
+        "reach-v3",
+        "--episodes",
+        "1",
+        "--policy",
+        "expert",
+        "--size",
+        "64",
+        "--out",
+        &s(&ro),
+        "--masks",
+    ]);
+    assert!(good, "{err}");
+    let rs = EpisodeStore::open(&ro).unwrap();
+    let rep = rs.load(0).unwrap();
+    assert_eq!(rep.masks("corner4").unwrap().dims()[1..], [64, 64]);
+    assert_eq!(
+        rep.masks("corner4").unwrap().dims()[0],
+        rep.images("corner4").unwrap().dims()[0]
+    );
+
     // Episodes without masks: one clear error.
     let plain = tmp("no-masks");
     ok(&collect(&plain, &["--episodes", "1"]));

@@ -85,6 +85,9 @@ pub struct Args {
     /// Write every episode (images, proprio, actions, states) into this dataset folder.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// With --out: also record per-frame instance masks, as `storm collect --masks` (MetaWorld).
+    #[arg(long, requires = "out")]
+    pub masks: bool,
     /// JSON-lines results: one line per episode, then a summary line.
     #[arg(long)]
     pub log: Option<PathBuf>,
@@ -193,6 +196,10 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         // LIBERO's demonstrations are human teleoperation; it ships no scripted policies.
         bail!("--policy expert exists for MetaWorld only (use zero or random)");
     }
+    if args.masks && args.env != "metaworld" {
+        // LIBERO renders through robosuite, whose segmentation is not wired up yet.
+        bail!("--masks records MetaWorld's segmentation; LIBERO masks are not implemented yet");
+    }
     python::start(venv)?;
     let (mut sim, render, fps, proprio_dim) = build(&args)?;
     let task = sim.task();
@@ -219,9 +226,18 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         let params = sim.params();
         let mut rng = Rng::stream(seed, "rollout-policy");
         let mut buffer = args.out.as_ref().map(|_| EpisodeBuffer::new());
+        let entities = match (&sim, args.masks) {
+            (Sim::MetaWorld(e), true) => Some(e.mask_entities()?),
+            _ => None,
+        };
         let mut success_step = None;
         let mut steps = 0;
         loop {
+            // The masks of the frame the action is taken in, rendered before the step.
+            let masks = match (&sim, &entities) {
+                (Sim::MetaWorld(e), Some(_)) => Some(e.masks()?),
+                _ => None,
+            };
             let action = match (args.policy, &sim) {
                 (Policy::Expert, Sim::MetaWorld(e)) => e.expert_action()?,
                 (Policy::Expert, _) => unreachable!("checked above"),
@@ -231,6 +247,9 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
             let step = sim.env().step(&action)?;
             if let Some(b) = buffer.as_mut() {
                 b.push(&obs.frame, &action, step.reward, step.success_now)?;
+                if let (Some(e), Some(m)) = (&entities, &masks) {
+                    b.push_masks(e, m)?;
+                }
             }
             steps += 1;
             if step.success && success_step.is_none() {
@@ -248,17 +267,20 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
                 Some(w) => w,
                 None => writer.insert(EpisodeWriter::create_or_open(
                     out,
-                    DatasetInfo::new(
-                        sim.name(),
-                        fps,
-                        serde_json::to_value(&render)?,
-                        &args.shift.to_string(),
-                        &render.cameras,
-                        (render.height, render.width),
-                        proprio_dim,
-                        obs.frame.state.len(),
-                        0, // physics state size differs per task; see each file
-                        action_dim,
+                    with_masks(
+                        args.masks,
+                        DatasetInfo::new(
+                            sim.name(),
+                            fps,
+                            serde_json::to_value(&render)?,
+                            &args.shift.to_string(),
+                            &render.cameras,
+                            (render.height, render.width),
+                            proprio_dim,
+                            obs.frame.state.len(),
+                            0, // physics state size differs per task; see each file
+                            action_dim,
+                        ),
                     ),
                 )?),
             };
@@ -341,4 +363,12 @@ pub fn run_tasks(args: TasksArgs, venv: Option<&Path>) -> Result<()> {
         other => bail!("unknown --env `{other}`: expected metaworld or libero"),
     }
     Ok(())
+}
+
+fn with_masks(masks: bool, info: DatasetInfo) -> DatasetInfo {
+    if masks {
+        info.with_masks(super::collect::masks_info())
+    } else {
+        info
+    }
 }
