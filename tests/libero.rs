@@ -333,3 +333,134 @@ fn rollout_and_tasks_run_from_the_cli() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("MetaWorld only"));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `rollout --out --masks` on LIBERO: the masks come from storm's segmentation renderer on
+/// robosuite's model (rebuilt at every reset, as LIBERO reloads its model), grouped into the Panda,
+/// the table and each object, and `discover --dataset episodes` scores them.
+#[test]
+fn instance_masks_on_libero_frames_are_recorded_and_scored() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(venv) = venv() else { return };
+    let dir = std::env::temp_dir().join(format!("storm-libero-masks-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let s = |p: &std::path::Path| p.display().to_string();
+    let out = dir.join("episodes");
+    let o = Command::new(env!("CARGO_BIN_EXE_storm"))
+        .arg("--python-venv")
+        .arg(&venv)
+        .args([
+            "rollout",
+            "--env",
+            "libero",
+            "--suite",
+            "libero_90",
+            "--task",
+            "0",
+        ])
+        .args([
+            "--episodes",
+            "1",
+            "--policy",
+            "zero",
+            "--horizon",
+            "3",
+            "--size",
+            "64",
+        ])
+        .args(["--masks", "--out", &s(&out)])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let store = EpisodeStore::open(&out).unwrap();
+    let ents = storm::data::episodes::read_mask_entities(&store.path(0).unwrap())
+        .unwrap()
+        .unwrap();
+    let names: Vec<&str> = ents.iter().map(|e| e.name.as_str()).collect();
+    for want in ["robot arm", "table", "wooden cabinet", "akita black bowl"] {
+        assert!(names.contains(&want), "{names:?}");
+    }
+    assert!(ents[0].bodies.iter().all(|b| b.starts_with("robot0_")
+        || b.starts_with("mount0_")
+        || b.starts_with("gripper0_")));
+    let ep = store.load(0).unwrap();
+    let m = ep.masks("agentview").unwrap();
+    assert_eq!(m.dims(), &[3, 64, 64]);
+    let first: Vec<u8> = m.get(0).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let id = |n: &str| ents.iter().find(|e| e.name == n).unwrap().id;
+    for n in ["robot arm", "table", "wooden cabinet"] {
+        assert!(
+            first.contains(&id(n)),
+            "{n} not visible in the first agentview frame"
+        );
+    }
+
+    // Scored by discover with an untrained module (the path, not a number).
+    let synth = dir.join("synth");
+    let run = dir.join("run");
+    let (ok, _, err) = common::storm(&[
+        "synth",
+        "--out",
+        &s(&synth),
+        "--images",
+        "60",
+        "--size",
+        "128",
+    ]);
+    assert!(ok, "{err}");
+    let o = Command::new(env!("CARGO_BIN_EXE_storm"))
+        .args([
+            "pretrain",
+            "--config",
+            "configs/pretrain-cpu.toml",
+            "--quiet",
+            "--steps",
+            "0",
+        ])
+        .args(["--data", &s(&synth), "--out", &s(&run)])
+        .env("STORM_CACHE", dir.join("cache"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report = dir.join("disc.json");
+    let o = Command::new(env!("CARGO_BIN_EXE_storm"))
+        .arg("--python-venv")
+        .arg(&venv)
+        .args([
+            "discover",
+            "--checkpoint",
+            &s(&run),
+            "--dataset",
+            "episodes",
+        ])
+        .args([
+            "--root",
+            &s(&out),
+            "--out",
+            &s(&report),
+            "--frame-stride",
+            "1",
+            "--overlays",
+            "0",
+        ])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(j["counts"]["images"], 3);
+    assert_eq!(j["robot_arm_conditioned"], 3);
+    let nouns = j["episodes"]["nouns"]
+        .as_object()
+        .unwrap()
+        .values()
+        .next()
+        .unwrap()
+        .clone();
+    assert!(
+        nouns.as_array().unwrap().iter().any(|n| n == "cabinet"),
+        "{nouns}"
+    );
+    // "cabinet" is bound to "wooden cabinet": two bound slots per frame.
+    assert_eq!(j["counts"]["conditioned_slots"], 6, "{j}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

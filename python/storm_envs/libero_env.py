@@ -36,6 +36,7 @@ import zipfile
 
 import numpy as np
 
+from storm_envs import render as _render
 from storm_envs import shifts as _shifts
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
@@ -424,7 +425,54 @@ class LiberoEnv:
         obs = self.env.regenerate_obs_from_state(sim_state)
         return (*self._observe(obs), bool(self.env.check_success()))
 
+    def _seg_state(self):
+        """(renderer, entities, body lut) for the current model. LIBERO reloads the model at
+        every reset, so both are rebuilt when the model object changes."""
+        model = self.env.env.sim.model._model
+        if getattr(self, "_seg_model", None) is not model:
+            if getattr(self, "_seg_renderer", None) is not None:
+                self._seg_renderer.close()
+            settings = {"msaa_samples": 0, "shadows": False, "reflection": False, "skybox": False}
+            self._seg_renderer = _render.Renderer(model, self.width, self.height, settings)
+            robot = [model.body(b).name for b in range(model.nbody)
+                     if model.body(b).name.startswith(("robot0_", "mount0_", "gripper0_"))]
+            names = {}
+            for b in range(1, model.nbody):
+                if model.body_parentid[b] == 0:
+                    n = model.body(b).name
+                    # akita_black_bowl_1_main -> "akita black bowl": the object's noun phrase.
+                    stem = n[: -len("_main")] if n.endswith("_main") else n
+                    parts = stem.split("_")
+                    while parts and parts[-1].isdigit():
+                        parts.pop()
+                    names[n] = " ".join(parts) or n
+            self._seg_entities = _render.entity_table(model, robot, names)
+            self._seg_model = model
+        return self._seg_renderer, *self._seg_entities
+
+    def mask_entities(self):
+        """The entity table of the current scene's instance masks (render.entity_table): the
+        Panda, its mount and gripper are "robot arm", every other top-level body (the table,
+        each object and fixture) its own entity, named by its body without `_<n>_main`."""
+        return self._seg_state()[1]
+
+    def masks(self):
+        """Per camera, upright (H, W) uint8 entity ids of the current state (0 = background),
+        rendered by storm's own segmentation renderer on robosuite's model."""
+        import mujoco
+
+        renderer, _entities, lut = self._seg_state()
+        model, data = self.env.env.sim.model._model, self.env.env.sim.data._data
+        out = []
+        for cam in self.cameras:
+            cid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam)
+            out.append(_render.oriented(lut[renderer.render_body_ids(data, cid)], _render.ORIENT_FLIP_ROWS))
+        return out
+
     def close(self):
+        if getattr(self, "_seg_renderer", None) is not None:
+            self._seg_renderer.close()
+            self._seg_renderer = None
         if self.env is not None:
             self.env.close()
             self.env = None

@@ -113,7 +113,7 @@ fn plan(args: &Args) -> Result<Plan> {
         ACTION_DIM,
     );
     let info = if args.masks {
-        info.with_masks(masks_info())
+        info.with_masks(masks_info("metaworld"))
     } else {
         info
     };
@@ -125,17 +125,27 @@ fn plan(args: &Args) -> Result<Plan> {
     Ok(Plan { render, info, jobs })
 }
 
-/// What `meta/info.json` says about the masks of a MetaWorld dataset.
-pub fn masks_info() -> MasksInfo {
+/// What `meta/info.json` says about the masks of a dataset of `env`.
+pub fn masks_info(env: &str) -> MasksInfo {
+    let robot = if env == "libero" {
+        "the Panda's (robot0_, mount0_, gripper0_ bodies)"
+    } else {
+        "the Sawyer's (right_arm_base_link's root, pedestal and gripper included)"
+    };
+    let named = if env == "libero" {
+        "every other one is named by its root body without `_<n>_main` (akita_black_bowl_1_main: \
+         \"akita black bowl\")"
+    } else {
+        "tablelink \"table\", RetainingWall \"wall\", every other one is named by its root body"
+    };
     MasksInfo {
-        source: "MuJoCo segmentation rendering (geoms and sites), grouped by body".into(),
-        grouping: "each child subtree of the world body is one entity: the Sawyer's \
-                   (right_arm_base_link's root, pedestal and gripper included) is \"robot arm\", \
-                   tablelink \"table\", RetainingWall \"wall\", storm's distractors \
-                   \"distractor\", every other one is named by its root body; world-body geoms \
-                   (floor), mocap bodies and empty pixels are background, id 0; each episode's \
-                   header lists its entity table (storm.masks)"
-            .into(),
+        source: "storm's MuJoCo segmentation rendering (geoms and sites), grouped by body".into(),
+        grouping: format!(
+            "each child subtree of the world body is one entity: {robot} is \"robot arm\", \
+             storm's distractors \"distractor\", {named}; world-body geoms (floor), mocap \
+             bodies and empty pixels are background, id 0; each episode's header lists its \
+             entity table (storm.masks)"
+        ),
     }
 }
 

@@ -85,7 +85,7 @@ pub struct Args {
     /// Write every episode (images, proprio, actions, states) into this dataset folder.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// With --out: also record per-frame instance masks, as `storm collect --masks` (MetaWorld).
+    /// With --out: also record per-frame instance masks, as `storm collect --masks`.
     #[arg(long, requires = "out")]
     pub masks: bool,
     /// JSON-lines results: one line per episode, then a summary line.
@@ -196,10 +196,6 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         // LIBERO's demonstrations are human teleoperation; it ships no scripted policies.
         bail!("--policy expert exists for MetaWorld only (use zero or random)");
     }
-    if args.masks && args.env != "metaworld" {
-        // LIBERO renders through robosuite, whose segmentation is not wired up yet.
-        bail!("--masks records MetaWorld's segmentation; LIBERO masks are not implemented yet");
-    }
     python::start(venv)?;
     let (mut sim, render, fps, proprio_dim) = build(&args)?;
     let task = sim.task();
@@ -226,9 +222,11 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
         let params = sim.params();
         let mut rng = Rng::stream(seed, "rollout-policy");
         let mut buffer = args.out.as_ref().map(|_| EpisodeBuffer::new());
+        // After the reset: LIBERO reloads its model at every reset.
         let entities = match (&sim, args.masks) {
             (Sim::MetaWorld(e), true) => Some(e.mask_entities()?),
-            _ => None,
+            (Sim::Libero(e), true) => Some(e.mask_entities()?),
+            (_, false) => None,
         };
         let mut success_step = None;
         let mut steps = 0;
@@ -236,7 +234,8 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
             // The masks of the frame the action is taken in, rendered before the step.
             let masks = match (&sim, &entities) {
                 (Sim::MetaWorld(e), Some(_)) => Some(e.masks()?),
-                _ => None,
+                (Sim::Libero(e), Some(_)) => Some(e.masks()?),
+                (_, None) => None,
             };
             let action = match (args.policy, &sim) {
                 (Policy::Expert, Sim::MetaWorld(e)) => e.expert_action()?,
@@ -269,6 +268,7 @@ pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
                     out,
                     with_masks(
                         args.masks,
+                        &args.env,
                         DatasetInfo::new(
                             sim.name(),
                             fps,
@@ -365,9 +365,9 @@ pub fn run_tasks(args: TasksArgs, venv: Option<&Path>) -> Result<()> {
     Ok(())
 }
 
-fn with_masks(masks: bool, info: DatasetInfo) -> DatasetInfo {
+fn with_masks(masks: bool, env: &str, info: DatasetInfo) -> DatasetInfo {
     if masks {
-        info.with_masks(super::collect::masks_info())
+        info.with_masks(super::collect::masks_info(env))
     } else {
         info
     }

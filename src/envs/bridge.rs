@@ -19,6 +19,7 @@ use pyo3::types::{PyList, PyTuple};
 use super::python::{py_error, with_gil};
 use super::render::{orient_into, Orientation};
 use super::{EnvError, EpisodeSpec, Frame, Image, Observation, Step};
+use crate::data::episodes::MaskEntity;
 
 /// `impl Env` (and close-on-drop) for a simulator struct whose field `env` is a [`PyEnv`]: every
 /// simulator is the same episode machine, only construction and extras differ.
@@ -73,7 +74,7 @@ pub(crate) struct PyEnv {
 }
 
 /// `json.dumps(x)` parsed: the simplest faithful way to bring a Python dict across.
-pub(crate) fn to_json(
+fn to_json(
     py: Python<'_>,
     x: &Bound<'_, PyAny>,
     what: &str,
@@ -158,6 +159,45 @@ impl PyEnv {
     }
     pub fn steps(&self) -> usize {
         self.steps
+    }
+
+    /// The entity table of the env's instance masks (its Python `mask_entities()`).
+    pub fn mask_entities(&self) -> Result<Vec<MaskEntity>, EnvError> {
+        with_gil(|py| {
+            let task = &self.task;
+            let e = self
+                .obj
+                .bind(py)
+                .call_method0("mask_entities")
+                .map_err(|e| py_error(py, e, "grouping bodies into entities", Some(task)))?;
+            let v = to_json(py, &e, "reading the entity table", task)?;
+            serde_json::from_value(v).map_err(|e| EnvError::Invalid {
+                what: "entity table",
+                value: task.clone(),
+                message: e.to_string(),
+            })
+        })
+    }
+
+    /// Instance masks of the current state: per camera, upright `(H·W)` entity ids (its Python
+    /// `masks()`, storm's segmentation renderer).
+    pub fn masks(&self) -> Result<Vec<Vec<u8>>, EnvError> {
+        self.require_episode()?;
+        with_gil(|py| {
+            let task = Some(self.task.as_str());
+            let list = self
+                .obj
+                .bind(py)
+                .call_method0("masks")
+                .map_err(|e| py_error(py, e, "rendering instance masks", task))?;
+            let list: Vec<numpy::PyReadonlyArray2<u8>> = list
+                .extract()
+                .map_err(|e| py_error(py, e, "reading instance masks", task))?;
+            Ok(list
+                .iter()
+                .map(|a| a.as_array().iter().copied().collect())
+                .collect())
+        })
     }
 
     pub fn require_episode(&self) -> Result<(), EnvError> {

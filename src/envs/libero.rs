@@ -33,6 +33,7 @@ use super::bridge::PyEnv;
 use super::python::{import, py_error, with_gil};
 use super::render::{RenderConfig, RenderPreset};
 use super::{EnvError, Observation};
+use crate::data::episodes::MaskEntity;
 
 /// The five suites, in LIBERO's order.
 pub const SUITES: [&str; 5] = [
@@ -164,6 +165,17 @@ pub struct Libero {
 }
 
 impl Libero {
+    /// The entity table of the current scene's instance masks (LIBERO reloads its model at
+    /// every reset: ask after the reset).
+    pub fn mask_entities(&self) -> Result<Vec<MaskEntity>, EnvError> {
+        self.env.mask_entities()
+    }
+
+    /// Instance masks of the current state, as [`super::MetaWorld::masks`].
+    pub fn masks(&self) -> Result<Vec<Vec<u8>>, EnvError> {
+        self.env.masks()
+    }
+
     /// Build the env (needs [`super::python::start`] on a LIBERO venv). Costs seconds: robosuite's
     /// import, the scene's XML compilation and the GL context.
     pub fn new(cfg: &LiberoConfig) -> Result<Self, EnvError> {

@@ -14,7 +14,7 @@
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
 
-use numpy::{PyReadonlyArray1, PyReadonlyArray2};
+use numpy::PyReadonlyArray1;
 use pyo3::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -181,43 +181,13 @@ impl MetaWorld {
 impl MetaWorld {
     /// The entity table of this task's instance masks (`storm_envs.render.entity_table`).
     pub fn mask_entities(&self) -> Result<Vec<MaskEntity>, EnvError> {
-        with_gil(|py| {
-            let task = &self.cfg.task;
-            let e = self
-                .env
-                .obj()
-                .bind(py)
-                .call_method0("mask_entities")
-                .map_err(|e| py_error(py, e, "grouping bodies into entities", Some(task)))?;
-            let v = super::bridge::to_json(py, &e, "reading the entity table", task)?;
-            serde_json::from_value(v).map_err(|e| EnvError::Invalid {
-                what: "entity table",
-                value: task.clone(),
-                message: e.to_string(),
-            })
-        })
+        self.env.mask_entities()
     }
 
     /// Instance masks of the current state: per camera, upright `(H·W)` entity ids (0 =
     /// background), rendered with MuJoCo's segmentation mode (~15-40 ms per 224² camera here).
     pub fn masks(&self) -> Result<Vec<Vec<u8>>, EnvError> {
-        self.env.require_episode()?;
-        with_gil(|py| {
-            let task = Some(self.cfg.task.as_str());
-            let list = self
-                .env
-                .obj()
-                .bind(py)
-                .call_method0("masks")
-                .map_err(|e| py_error(py, e, "rendering instance masks", task))?;
-            let list: Vec<PyReadonlyArray2<u8>> = list
-                .extract()
-                .map_err(|e| py_error(py, e, "reading instance masks", task))?;
-            Ok(list
-                .iter()
-                .map(|a| a.as_array().iter().copied().collect())
-                .collect())
-        })
+        self.env.masks()
     }
 }
 

@@ -288,19 +288,21 @@ fn normalise(s: &str) -> String {
 }
 
 /// Bind each noun to the GT instance it names (index into `names`, -1 if none): the same words,
-/// or the noun's head word (its last) equal to the instance's name ("red bin" names "bin"). An
-/// instance is bound to one noun at most, the first that names it.
+/// or else the same head word (the last: "red bin" names "bin", "black bowl" names LIBERO's
+/// "akita black bowl"). An instance is bound to one noun at most, the first that names it.
 pub fn bind_nouns(nouns: &[String], names: &[String]) -> Vec<i64> {
+    let head = |s: &str| s.rsplit(' ').next().unwrap_or("").to_string();
     let names: Vec<String> = names.iter().map(|n| normalise(n)).collect();
+    let heads: Vec<String> = names.iter().map(|n| head(n)).collect();
     let mut taken = vec![false; names.len()];
     nouns
         .iter()
         .map(|noun| {
             let noun = normalise(noun);
-            let head = noun.rsplit(' ').next().unwrap_or("").to_string();
+            let h = head(&noun);
             let hit = (0..names.len())
                 .find(|&j| !taken[j] && names[j] == noun)
-                .or_else(|| (0..names.len()).find(|&j| !taken[j] && names[j] == head));
+                .or_else(|| (0..names.len()).find(|&j| !taken[j] && heads[j] == h));
             match hit {
                 Some(j) => {
                     taken[j] = true;
@@ -414,16 +416,30 @@ mod tests {
 
     #[test]
     fn nouns_bind_to_the_instances_they_name() {
-        let names: Vec<String> = ["table", "robot arm", "coffee_machine", "bin", "bin"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        let nouns: Vec<String> = ["coffee machine", "red bin", "blue bin", "goal", "robot arm"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-        assert_eq!(bind_nouns(&nouns, &names), vec![2, 3, 4, -1, 1]);
-        assert_eq!(bind_nouns(&nouns, &[]), vec![-1; 5]);
+        let strings = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let names = strings(&[
+            "table",
+            "robot arm",
+            "coffee_machine",
+            "bin",
+            "bin",
+            "akita black bowl",
+        ]);
+        let nouns = strings(&[
+            "coffee machine",
+            "red bin",
+            "blue bin",
+            "goal",
+            "black bowl",
+            "robot arm",
+        ]);
+        assert_eq!(bind_nouns(&nouns, &names), vec![2, 3, 4, -1, 5, 1]);
+        assert_eq!(bind_nouns(&nouns, &[]), vec![-1; 6]);
+        // "arm" alone is the robot arm's head word, but not after "robot arm" took it.
+        assert_eq!(
+            bind_nouns(&strings(&["robot arm", "arm"]), &names),
+            vec![1, -1]
+        );
     }
 
     #[test]
