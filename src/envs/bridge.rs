@@ -44,6 +44,17 @@ macro_rules! env_over_py_env {
             fn action_dim(&self) -> usize {
                 self.env.action_dim()
             }
+            fn episode_params(&self) -> &serde_json::Value {
+                self.env.shift_params()
+            }
+            fn mask_entities(
+                &self,
+            ) -> Result<Vec<$crate::data::episodes::MaskEntity>, $crate::envs::EnvError> {
+                self.env.mask_entities()
+            }
+            fn masks(&self) -> Result<Vec<Vec<u8>>, $crate::envs::EnvError> {
+                self.env.masks()
+            }
             fn close(&mut self) {
                 self.env.close();
             }

@@ -22,7 +22,6 @@ use super::bridge::PyEnv;
 use super::python::{import, py_error, with_gil};
 use super::render::{Orientation, RenderConfig};
 use super::EnvError;
-use crate::data::episodes::MaskEntity;
 
 /// MetaWorld's `max_path_length`: a 501st step raises inside MetaWorld.
 pub const MAX_HORIZON: usize = 500;
@@ -175,19 +174,6 @@ impl MetaWorld {
                 .map_err(|e| py_error(py, e, "reading the expert's action", task))?;
             Ok(a.as_array().to_vec())
         })
-    }
-}
-
-impl MetaWorld {
-    /// The entity table of this task's instance masks (`storm_envs.render.entity_table`).
-    pub fn mask_entities(&self) -> Result<Vec<MaskEntity>, EnvError> {
-        self.env.mask_entities()
-    }
-
-    /// Instance masks of the current state: per camera, upright `(H·W)` entity ids (0 =
-    /// background), rendered with MuJoCo's segmentation mode (~15-40 ms per 224² camera here).
-    pub fn masks(&self) -> Result<Vec<Vec<u8>>, EnvError> {
-        self.env.masks()
     }
 }
 

@@ -15,6 +15,7 @@
 //! | [`libero`] | the LIBERO [`Env`] (5 suites, official init states, both cameras, `check_success`) |
 //! | [`nouns`] | spaCy nouns of an instruction + "robot arm" |
 //! | [`hdf5`] | LIBERO / robomimic HDF5 demonstrations → our episode format |
+//! | [`video`] | MP4 files of episode frames, through the venv's `imageio-ffmpeg` |
 
 pub mod bridge;
 pub mod hdf5;
@@ -24,6 +25,7 @@ pub mod nouns;
 pub mod python;
 pub mod render;
 pub mod shifts;
+pub mod video;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -70,6 +72,15 @@ pub trait Env {
     fn step(&mut self, action: &[f32]) -> Result<Step, EnvError>;
     fn instruction(&self) -> &str;
     fn action_dim(&self) -> usize;
+    /// What the last reset drew (the shift's parameters, LIBERO's init state; JSON, `{}` when
+    /// nothing was drawn), for the episode's record.
+    fn episode_params(&self) -> &serde_json::Value;
+    /// The entity table of the instance masks of the current scene (ask after a reset: LIBERO
+    /// reloads its model at every reset).
+    fn mask_entities(&self) -> Result<Vec<crate::data::episodes::MaskEntity>, EnvError>;
+    /// Instance masks of the current state: per camera, upright `(H·W)` entity ids, 0 =
+    /// background (storm's segmentation renderer, `storm_envs.render`).
+    fn masks(&self) -> Result<Vec<Vec<u8>>, EnvError>;
     /// Free the simulator and its GL context now, rather than at interpreter shutdown.
     fn close(&mut self);
 }
