@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 
-use crate::data::episodes::{DatasetInfo, EpisodeBuffer, EpisodeMeta, EpisodeWriter};
+use crate::data::episodes::{DatasetInfo, EpisodeBuffer, EpisodeMeta, EpisodeWriter, MasksInfo};
 use crate::envs::metaworld::{self, FPS, PROPRIO_DIM};
 use crate::envs::render::RenderPreset;
 use crate::envs::{python, Env, EpisodeSpec, MetaWorld, MetaWorldConfig, RenderConfig, Shift};
@@ -65,6 +65,11 @@ pub struct Args {
     /// Worker processes.
     #[arg(long, default_value_t = 1)]
     pub workers: usize,
+    /// Also record per-frame instance masks (`observation.masks.<camera>`, entity ids grouped
+    /// at body level: the robot, the table, each task object), for `storm discover --dataset
+    /// episodes`.
+    #[arg(long)]
+    pub masks: bool,
     /// Internal: run as worker I of N (`I/N`), spawned by a parent `storm collect`.
     #[arg(long, hide = true)]
     pub worker: Option<String>,
@@ -112,12 +117,41 @@ fn plan(args: &Args) -> Result<Plan> {
         0, // physics state size differs per task (nq + nv + 7 nmocap); see each file
         ACTION_DIM,
     );
+    let info = if args.masks {
+        info.with_masks(masks_info("metaworld"))
+    } else {
+        info
+    };
     let jobs = args
         .tasks
         .iter()
         .flat_map(|t| (0..args.episodes).map(move |k| (t.clone(), k)))
         .collect();
     Ok(Plan { render, info, jobs })
+}
+
+/// What `meta/info.json` says about the masks of a dataset of `env`.
+pub fn masks_info(env: &str) -> MasksInfo {
+    let robot = if env == "libero" {
+        "the Panda's (robot0_, mount0_, gripper0_ bodies)"
+    } else {
+        "the Sawyer's (right_arm_base_link's root, pedestal and gripper included)"
+    };
+    let named = if env == "libero" {
+        "every other one is named by its root body without `_<n>_main` (akita_black_bowl_1_main: \
+         \"akita black bowl\")"
+    } else {
+        "tablelink \"table\", RetainingWall \"wall\", every other one is named by its root body"
+    };
+    MasksInfo {
+        source: "storm's MuJoCo segmentation rendering (geoms and sites), grouped by body".into(),
+        grouping: format!(
+            "each child subtree of the world body is one entity: {robot} is \"robot arm\", \
+             storm's distractors \"distractor\", {named}; world-body geoms (floor), mocap \
+             bodies and empty pixels are background, id 0; each episode's header lists its \
+             entity table (storm.masks)"
+        ),
+    }
 }
 
 pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
@@ -242,6 +276,7 @@ fn demo(
         stop_at_success: true,
         keep_frames: true,
         video_camera: None,
+        masks: args.masks,
     };
     let mut failed_seeds = Vec::new();
     for attempt in 0..args.max_attempts {
@@ -318,6 +353,9 @@ fn spawn_workers(
             .arg(args.max_attempts.to_string())
             .arg("--worker")
             .arg(format!("{i}/{n}"));
+        if args.masks {
+            cmd.arg("--masks");
+        }
         children.push(
             cmd.spawn()
                 .with_context(|| format!("starting worker {i}"))?,

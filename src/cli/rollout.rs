@@ -83,6 +83,9 @@ pub struct Args {
     /// Write every episode (images, proprio, actions, states) into this dataset folder.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// With --out: also record per-frame instance masks, as `storm collect --masks`.
+    #[arg(long, requires = "out")]
+    pub masks: bool,
     /// JSON-lines results: one line per episode, then a summary line.
     #[arg(long)]
     pub log: Option<PathBuf>,
@@ -168,6 +171,7 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
         stop_at_success: args.stop_at_success,
         keep_frames: args.out.is_some(),
         video_camera: None,
+        masks: args.masks,
     };
     for k in 0..args.episodes {
         let seed = args.seed_base + k as u64;
@@ -182,17 +186,21 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
                 Some(w) => w,
                 None => writer.insert(EpisodeWriter::create_or_open(
                     dest,
-                    DatasetInfo::new(
+                    with_masks(
+                        args.masks,
                         &settings.env,
-                        settings.fps(),
-                        serde_json::to_value(render)?,
-                        &args.shift.to_string(),
-                        &render.cameras,
-                        (render.height, render.width),
-                        settings.proprio_dim(),
-                        out.last.state.len(),
-                        0, // physics state size differs per task; see each file
-                        action_dim,
+                        DatasetInfo::new(
+                            &settings.env,
+                            settings.fps(),
+                            serde_json::to_value(render)?,
+                            &args.shift.to_string(),
+                            &render.cameras,
+                            (render.height, render.width),
+                            settings.proprio_dim(),
+                            out.last.state.len(),
+                            0, // physics state size differs per task; see each file
+                            action_dim,
+                        ),
                     ),
                 )?),
             };
@@ -276,4 +284,12 @@ pub fn run_tasks(args: TasksArgs, venv: Option<&Path>) -> Result<()> {
         other => bail!("unknown --env `{other}`: expected metaworld or libero"),
     }
     Ok(())
+}
+
+fn with_masks(masks: bool, env: &str, info: DatasetInfo) -> DatasetInfo {
+    if masks {
+        info.with_masks(super::collect::masks_info(env))
+    } else {
+        info
+    }
 }

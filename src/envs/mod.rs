@@ -75,6 +75,12 @@ pub trait Env {
     /// What the last reset drew (the shift's parameters, LIBERO's init state; JSON, `{}` when
     /// nothing was drawn), for the episode's record.
     fn episode_params(&self) -> &serde_json::Value;
+    /// The entity table of the instance masks of the current scene (ask after a reset: LIBERO
+    /// reloads its model at every reset).
+    fn mask_entities(&self) -> Result<Vec<crate::data::episodes::MaskEntity>, EnvError>;
+    /// Instance masks of the current state: per camera, upright `(H·W)` entity ids, 0 =
+    /// background (storm's segmentation renderer, `storm_envs.render`).
+    fn masks(&self) -> Result<Vec<Vec<u8>>, EnvError>;
     /// Free the simulator and its GL context now, rather than at interpreter shutdown.
     fn close(&mut self);
 }

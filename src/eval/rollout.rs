@@ -23,6 +23,8 @@ pub struct EpisodeOptions {
     pub keep_frames: bool,
     /// Keep this camera's images, first observation included (for a video).
     pub video_camera: Option<String>,
+    /// With `keep_frames`: also record each frame's instance masks (`collect/rollout --masks`).
+    pub masks: bool,
 }
 
 /// What one episode gave.
@@ -84,14 +86,31 @@ pub fn play_episode(
         Ok(())
     };
     keep_video(&obs.frame, &mut video)?;
+    let entities = match (opts.masks, opts.keep_frames) {
+        (true, true) => Some(env.mask_entities()?),
+        (true, false) => {
+            return Err(EvalError::Usage(
+                "instance masks are recorded with the frames: set keep_frames".into(),
+            ))
+        }
+        (false, _) => None,
+    };
     let mut steps = 0;
     let mut success_step = None;
     loop {
         on_step(steps);
+        // Rendered before the step: the masks belong to the frame the action is taken in.
+        let masks = match &entities {
+            Some(_) => Some(env.masks()?),
+            None => None,
+        };
         let action = policy.act(&obs)?;
         let step = env.step(&action)?;
         if let Some(b) = buffer.as_mut() {
             b.push(&obs.frame, &action, step.reward, step.success_now)?;
+            if let (Some(e), Some(m)) = (&entities, &masks) {
+                b.push_masks(e, m)?;
+            }
         }
         steps += 1;
         if step.success && success_step.is_none() {

@@ -103,6 +103,7 @@ pub fn serve(dir: &Path, worker: usize, make_policy: &PolicyFactory) -> Result<(
                 stop_at_success: m.stop_at_success,
                 keep_frames: false,
                 video_camera: job.video.then(|| m.sim.render.cameras[0].clone()),
+                masks: false,
             };
             let spec = crate::envs::EpisodeSpec {
                 seed: item.seed,

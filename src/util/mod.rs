@@ -10,3 +10,4 @@ pub mod hub;
 pub mod log;
 pub mod progress;
 pub mod rng;
+pub mod zip;
