@@ -318,6 +318,26 @@ impl FrozenModels {
             .patch_features(&self.clip_pre.apply_batch(&views, device)?)?)
     }
 
+    /// Noun-conditioned initial slots for a batch: per item its nouns (at most `k`, in slot
+    /// order), embedded with this CLIP text tower ([`SlotInit::from_nouns`]).
+    pub fn noun_init(
+        &self,
+        nouns: &[Vec<String>],
+        k: usize,
+        device: &Device,
+    ) -> Result<crate::slots::SlotInit> {
+        Ok(crate::slots::SlotInit::from_nouns(
+            nouns,
+            k,
+            self.widths().2,
+            |names| {
+                self.text_embeddings(names)
+                    .map_err(|e| candle_core::Error::Msg(e.to_string()))
+            },
+            device,
+        )?)
+    }
+
     /// Projected CLIP-text embeddings `(n, E)` of `texts`.
     pub fn text_embeddings(&self, texts: &[&str]) -> Result<Tensor> {
         Ok(self

@@ -1,6 +1,8 @@
 //! The STORM module: every trainable variable receives a gradient from the full objective,
 //! masks are distributions over slots, and initialisation is a function of the seed.
 
+mod common;
+
 use candle_core::{DType, Device, Tensor, D};
 use candle_nn::VarMap;
 use storm::nn::init::trainable;
@@ -166,16 +168,7 @@ fn encode_gives_forwards_slots_and_masks_and_decode_its_reconstruction() {
             (&out.reconstruction, &rec),
             (&out.decoder_masks, &dmasks),
         ] {
-            let d: f32 = (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .max(0)
-                .unwrap()
-                .to_scalar()
-                .unwrap();
+            let d = common::max_abs_diff(a, b);
             assert_eq!(d, 0.0, "{kind:?}");
         }
     }

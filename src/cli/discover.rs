@@ -12,8 +12,8 @@ use candle_core::Device;
 use crate::data::episodes::{episode_records, read_mask_entities, EpisodeStore};
 use crate::data::{Dataset, Format, ImageRecord};
 use crate::eval::discovery::{
-    bind_nouns, input_preprocess, noun_init, overlay, predict_masks, save_overlay, score_batch,
-    score_masks, slot_legend, DiscoveryConfig, MaskSource, Protocol, SlotLegend,
+    bind_nouns, input_preprocess, overlay, predict_masks, save_overlay, score_batch, score_masks,
+    slot_legend, DiscoveryConfig, MaskSource, Protocol, SlotLegend,
 };
 use crate::eval::{MetricAccumulator, MetricConfig, MetricsReport};
 use crate::pipeline::{load_module, BackboneOverrides, FrozenModels};
@@ -319,7 +319,8 @@ fn run_episodes(
             let feats = models
                 .dinov2_features_with(&pre, &images, device)
                 .map_err(|e| anyhow!("{e}"))?;
-            let init = noun_init(models, &vec![words.clone(); chunk.len()], k, device)
+            let init = models
+                .noun_init(&vec![words.clone(); chunk.len()], k, device)
                 .map_err(|e| anyhow!("{e}"))?;
             let (masks, shape) =
                 predict_masks(module, models, &feats, &init, &cfg).map_err(|e| anyhow!("{e}"))?;

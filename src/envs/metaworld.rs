@@ -192,17 +192,6 @@ pub(crate) fn render_settings<'py>(
 
 super::bridge::env_over_py_env!(MetaWorld);
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn the_instruction_table_covers_the_fifty_tasks() {
-        let t = super::instructions();
-        assert_eq!(t.len(), 50);
-        assert!(t.keys().all(|k| k.ends_with("-v3")));
-        assert!(super::instruction("pick-place-v9").is_err());
-    }
-}
-
 /// MetaWorld's scripted expert for `task` as a function of the observation vector alone (a
 /// frame's `state`, the 39-d observation): the same action [`MetaWorld::expert_action`] gives
 /// for that state, without holding the env. Needs [`super::python::start`] first.
@@ -219,4 +208,15 @@ pub fn expert_action_for(task: &str, state: &[f64]) -> Result<Vec<f32>, EnvError
             .map_err(|e| py_error(py, e, "reading the expert's action", t))?;
         Ok(a.as_array().to_vec())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_instruction_table_covers_the_fifty_tasks() {
+        let t = super::instructions();
+        assert_eq!(t.len(), 50);
+        assert!(t.keys().all(|k| k.ends_with("-v3")));
+        assert!(super::instruction("pick-place-v9").is_err());
+    }
 }

@@ -199,7 +199,6 @@ pub fn conditioning(
     first_index: usize,
     device: &Device,
 ) -> Result<(SlotInit, Vec<Vec<i64>>)> {
-    let e = models.widths().2;
     let mut nouns = Vec::with_capacity(records.len());
     let mut selected = Vec::with_capacity(records.len());
     for (i, rec) in records.iter().enumerate() {
@@ -210,17 +209,7 @@ pub fn conditioning(
         selected.push(s);
         nouns.push(sel.names);
     }
-    let init = SlotInit::from_nouns(
-        &nouns,
-        k,
-        e,
-        |names| {
-            models
-                .text_embeddings(names)
-                .map_err(|e| candle_core::Error::Msg(e.to_string()))
-        },
-        device,
-    )?;
+    let init = models.noun_init(&nouns, k, device)?;
     Ok((init, selected))
 }
 
@@ -352,26 +341,6 @@ pub fn bind_nouns(nouns: &[String], names: &[String]) -> Vec<i64> {
             }
         })
         .collect()
-}
-
-/// Slot initialisation from given nouns per image (an instruction's, at most K each).
-pub fn noun_init(
-    models: &FrozenModels,
-    nouns: &[Vec<String>],
-    k: usize,
-    device: &Device,
-) -> Result<SlotInit> {
-    Ok(SlotInit::from_nouns(
-        nouns,
-        k,
-        models.widths().2,
-        |names| {
-            models
-                .text_embeddings(names)
-                .map_err(|e| candle_core::Error::Msg(e.to_string()))
-        },
-        device,
-    )?)
 }
 
 const PALETTE: [[u8; 3]; 12] = [

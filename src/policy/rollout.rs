@@ -280,18 +280,11 @@ impl Policy for LearnedPolicy {
         if let Some(s) = &self.info.slots {
             let nouns = self.nouns(instruction)?;
             let chosen = select_nouns(&nouns, s.num_slots, &mut noun_rng(seed, 0)).names;
-            let models = &self.models;
-            self.init = Some(SlotInit::from_nouns(
-                &[chosen],
-                s.num_slots,
-                s.text_dim,
-                |names| {
-                    models
-                        .text_embeddings(names)
-                        .map_err(|e| candle_core::Error::Msg(e.to_string()))
-                },
-                &self.device,
-            )?);
+            self.init = Some(
+                self.models
+                    .noun_init(&[chosen], s.num_slots, &self.device)
+                    .map_err(|e| PolicyError::Usage(e.to_string()))?,
+            );
         }
         self.noise = Rng::stream(seed, "policy-slot-noise");
         self.history.clear();

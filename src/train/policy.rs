@@ -827,6 +827,24 @@ impl Trainer {
         Ok(stats)
     }
 
+    /// The trained models with their optimisers, as checkpoints name them: the policy, and the
+    /// module when it trains.
+    pub fn trained(&mut self) -> Vec<Trained<'_>> {
+        let mut list = vec![Trained {
+            name: "policy",
+            map: &self.policy_map,
+            opt: &mut self.policy_opt,
+        }];
+        if let Some(mo) = self.module_opt.as_mut() {
+            list.push(Trained {
+                name: "module",
+                map: &self.module_map,
+                opt: mo,
+            });
+        }
+        list
+    }
+
     pub fn info(&self, demos: &Demos, models: &FrozenModels, step: u64) -> Result<PolicyInfo> {
         let mut tasks: Vec<String> = demos.episodes.iter().map(|e| e.0.clone()).collect();
         tasks.sort();
@@ -982,28 +1000,9 @@ pub fn train(
         dropout_rng: Rng::stream(cfg.run.seed, "dropout"),
     };
     if opts.resume {
-        let Trainer {
-            policy_map,
-            policy_opt,
-            module_map,
-            module_opt,
-            ..
-        } = trainer;
-        let mut models_list = vec![Trained {
-            name: "policy",
-            map: policy_map,
-            opt: policy_opt,
-        }];
-        if let Some(mo) = module_opt.as_mut() {
-            models_list.push(Trained {
-                name: "module",
-                map: module_map,
-                opt: mo,
-            });
-        }
         state = resume(
             run,
-            &mut models_list,
+            &mut trainer.trained(),
             |s: &PolicyTrainState| s.step,
             &device,
         )?;
@@ -1017,26 +1016,7 @@ pub fn train(
         bar.finish_and_clear();
     }
     let checkpoint = |state: &PolicyTrainState, t: &mut Trainer| -> Result<()> {
-        let Trainer {
-            policy_map,
-            policy_opt,
-            module_map,
-            module_opt,
-            ..
-        } = t;
-        let mut list = vec![Trained {
-            name: "policy",
-            map: policy_map,
-            opt: policy_opt,
-        }];
-        if let Some(mo) = module_opt.as_mut() {
-            list.push(Trained {
-                name: "module",
-                map: module_map,
-                opt: mo,
-            });
-        }
-        save(run, state.step, &list, state)
+        save(run, state.step, &t.trained(), state)
     };
     let (mut first, mut last) = (None, None);
     let t0 = Instant::now();
