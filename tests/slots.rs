@@ -148,3 +148,100 @@ fn initial_weights_are_a_function_of_the_seed() {
     assert_eq!(diff(&a, &b), 0.0);
     assert!(diff(&a, &c) > 0.0);
 }
+
+/// The decoder's split first layer (`W·slot` over B·K rows plus `W·pos + b` over N rows,
+/// broadcast-added before the ReLU) equals the definition on the broadcast `slot + pos`, in value
+/// and in every gradient (each decoder variable and the slots themselves).
+#[test]
+fn split_decoder_first_layer_equals_the_broadcast_definition() {
+    use candle_core::Var;
+    use storm::slots::MlpDecoder;
+    let dev = Device::Cpu;
+    for hidden in [vec![32usize, 24], vec![]] {
+        let vm = VarMap::new();
+        let dec =
+            MlpDecoder::new(16, &hidden, 12, 9, 1e-5, trainable(&vm, Rng::new(5), &dev)).unwrap();
+        // Larger than the 0.02 init so that the position term matters and ReLUs switch.
+        for var in vm.all_vars() {
+            let t = Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap();
+            var.set(&t).unwrap();
+        }
+        let mut r = Rng::new(6);
+        let slots = Var::from_tensor(
+            &Tensor::from_vec(r.normal_vec(3 * 5 * 16, 0.0, 1.0), (3, 5, 16), &dev).unwrap(),
+        )
+        .unwrap();
+        let target =
+            Tensor::from_vec(r.normal_vec(3 * 9 * 12, 0.0, 1.0), (3, 9, 12), &dev).unwrap();
+        let run = |f: &dyn Fn(&Tensor) -> candle_core::Result<(Tensor, Tensor)>| {
+            let (recon, alpha) = f(slots.as_tensor()).unwrap();
+            // A loss that weighs both outputs, so every path to every variable is exercised.
+            let loss = ((&recon - &target)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                + alpha.sqr().unwrap().sum_all().unwrap())
+            .unwrap();
+            let g = loss.backward().unwrap();
+            (recon, alpha, g)
+        };
+        let (r_new, a_new, g_new) = run(&|s| dec.forward(s));
+        let (r_old, a_old, g_old) = run(&|s| dec.forward_reference(s));
+        let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        };
+        let scale = |a: &Tensor| -> f32 {
+            a.abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+                .max(1.0)
+        };
+        assert!(
+            max_diff(&r_new, &r_old) <= 1e-5 * scale(&r_old),
+            "reconstruction differs"
+        );
+        assert!(max_diff(&a_new, &a_old) <= 1e-5, "masks differ");
+        let mut vars: Vec<(String, Tensor)> = vm
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(n, v)| (n.clone(), v.as_tensor().clone()))
+            .collect();
+        vars.push(("slots".into(), slots.as_tensor().clone()));
+        assert!(vars.len() >= 2 * (hidden.len() + 1) + 2);
+        for (name, v) in &vars {
+            let gn = g_new
+                .get(v)
+                .unwrap_or_else(|| panic!("{name}: no gradient (split)"));
+            let go = g_old
+                .get(v)
+                .unwrap_or_else(|| panic!("{name}: no gradient (reference)"));
+            let d = max_diff(gn, go);
+            assert!(d <= 1e-5 * scale(go), "{name}: gradients differ by {d}");
+            let gmax = gn
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(
+                gmax > 0.0 && gmax.is_finite(),
+                "{name}: zero or non-finite gradient"
+            );
+        }
+    }
+}

@@ -47,6 +47,26 @@ impl Mlp {
         })
     }
 
+    /// The Linear layers in order (ReLU between consecutive ones, none after the last).
+    pub fn layers(&self) -> &[Linear] {
+        &self.layers
+    }
+
+    /// Layers `from..` applied to `h`, which must already be the activated output of layer
+    /// `from - 1` (or the input when `from == 0`, skipping the initial norm and the residual):
+    /// lets a caller compute the first layer more cheaply (the decoder's `W·slot + W·pos`).
+    pub fn forward_from(&self, from: usize, h: &Tensor) -> Result<Tensor> {
+        let last = self.layers.len() - 1;
+        let mut h = h.clone();
+        for (i, l) in self.layers.iter().enumerate().skip(from) {
+            h = l.forward(&h)?;
+            if i < last {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = match &self.norm {
             Some(n) => n.forward(x)?,
