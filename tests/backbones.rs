@@ -334,3 +334,40 @@ fn load_errors_name_the_file_and_problem() {
         .to_string();
     assert!(err.contains("config.json"), "{err}");
 }
+
+/// The frozen backbones run without an autograd graph: loaded weights are plain tensors, so every
+/// op takes candle's fused inference kernels (LayerNorm, softmax; see `src/nn/mod.rs`) and nothing
+/// keeps the forward's intermediates alive for a backward that never comes. A weight loaded as a
+/// variable, or a composite that re-enters the graph, would make these outputs track ops.
+#[test]
+fn frozen_backbones_build_no_autograd_graph() {
+    let g = load("dinov2-tiny/golden.safetensors");
+    let px = &g["pixel_values_224x224"];
+    let d = dinov2();
+    assert!(
+        !d.patch_features(px).unwrap().track_op(),
+        "dinov2 patch features"
+    );
+    let states = d.hidden_states(px, &[1, 2]).unwrap();
+    assert!(states.iter().all(|s| !s.track_op()), "dinov2 hidden states");
+    let w = clip_weights();
+    let gc = load("clip-tiny/golden.safetensors");
+    let pxc = &gc["pixel_values_224x224"];
+    let vision = ClipVision::load(&w, DType::F32, &Device::Cpu).unwrap();
+    let o = vision.forward_full(pxc).unwrap();
+    assert!(
+        !o.last_hidden_state.track_op() && !o.image_embeds.track_op(),
+        "clip vision"
+    );
+    let dense = ClipDense::new(vision, DenseMode::MaskClip);
+    assert!(!dense.patch_features(pxc).unwrap().track_op(), "clip dense");
+    let tok = ClipTokenizer::load(&fixture("clip-tokenizer")).unwrap();
+    let text = ClipText::load(&w, DType::F32, &Device::Cpu).unwrap();
+    let t = text
+        .forward(&tok.encode_batch(&["a red cube"]).unwrap())
+        .unwrap();
+    assert!(
+        !t.last_hidden_state.track_op() && !t.embeds.track_op(),
+        "clip text"
+    );
+}
