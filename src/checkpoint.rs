@@ -196,3 +196,25 @@ pub fn load_varmap(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    #[test]
+    fn a_snapshot_does_not_change_when_the_variable_does() {
+        let map = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&map, DType::F32, &Device::Cpu);
+        let w = vb
+            .get_with_hints(3, "w", candle_nn::Init::Const(1.0))
+            .unwrap();
+        let snap = varmap_tensors(&map);
+        // An optimiser step writes into the variable's storage in place.
+        map.data().lock().unwrap()["w"]
+            .set(&Tensor::new(&[5f32, 6., 7.], &Device::Cpu).unwrap())
+            .unwrap();
+        assert_eq!(w.to_vec1::<f32>().unwrap(), vec![5., 6., 7.]);
+        assert_eq!(snap["w"].to_vec1::<f32>().unwrap(), vec![1., 1., 1.]);
+    }
+}

@@ -145,8 +145,8 @@ fn manifest(args: &Args, venv: Option<&Path>) -> Result<Manifest> {
         horizon,
     )?;
     if sim.libero_suite.is_some() {
-        // LIBERO's task list comes from its BDDL files.
-        python::start(venv)?;
+        // LIBERO's task list comes from its BDDL files, in LIBERO's own venv.
+        python::start_in(venv, python::Venv::Libero)?;
     }
     let known = sim.known_tasks()?;
     let requested: Vec<String> = match (&suite, &args.tasks) {
@@ -282,7 +282,13 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
     let t0 = Instant::now();
     if !jobs.is_empty() {
         let exe = std::env::current_exe().context("locating the storm binary")?;
-        let venv = python::resolve_venv(venv)?;
+        // Workers get the venv resolved here (LIBERO's own for LIBERO), found from any directory.
+        let which = if m.sim.env == "libero" {
+            python::Venv::Libero
+        } else {
+            python::Venv::Main
+        };
+        let venv = python::resolve(venv, which)?;
         let venv = venv.canonicalize().unwrap_or(venv);
         let spawn = |i: usize| {
             let mut c = Command::new(&exe);

@@ -675,6 +675,26 @@ impl Trainer {
         noise: &mut Rng,
         dropout_rng: &mut Rng,
     ) -> Result<(Tensor, Option<crate::slots::StormLosses>)> {
+        let (input, refine) = self.inputs(demos, batch, step, noise)?;
+        let mut dropout = Dropout {
+            p: self.cfg.policy.dropout,
+            rng: dropout_rng,
+        };
+        let loss = self
+            .net
+            .loss(&input, &batch.actions, &batch.pad, Some(&mut dropout))?;
+        Ok((loss, refine))
+    }
+
+    /// The policy's inputs for a batch (the visual tokens computed as the visual model does)
+    /// and, for models that refine their module, the refinement loss.
+    pub fn inputs(
+        &self,
+        demos: &Demos,
+        batch: &PolicyBatch,
+        step: u64,
+        noise: &mut Rng,
+    ) -> Result<(PolicyInput, Option<crate::slots::StormLosses>)> {
         let b = batch.task.dim(0)?;
         let t = self.cfg.policy.history;
         let ids = Tensor::from_vec(
@@ -751,14 +771,7 @@ impl Trainer {
             proprio: batch.input_proprio.clone(),
             task: batch.task.clone(),
         };
-        let mut dropout = Dropout {
-            p: self.cfg.policy.dropout,
-            rng: dropout_rng,
-        };
-        let loss = self
-            .net
-            .loss(&input, &batch.actions, &batch.pad, Some(&mut dropout))?;
-        Ok((loss, refine))
+        Ok((input, refine))
     }
 
     /// Gradients of the policy loss and of the refinement loss, kept apart (for detached
@@ -1088,14 +1101,36 @@ pub fn train(
     })
 }
 
-/// The first episode's first frame and its slot masks to the recording (a no-op when disabled).
+/// At a checkpoint, to the recording (a no-op when disabled): the predicted and the
+/// demonstrated chunk of a fixed window (per action dimension, demo units), and the first
+/// episode's first frame with its slot masks.
 fn record_masks(rec: &Recorder, t: &Trainer, demos: &Demos, step: u64) -> Result<()> {
-    let (Some(module), Some(feats), Some(img), true) = (
-        &t.module,
-        &demos.features,
-        demos.first_images.first(),
-        rec.is_enabled(),
-    ) else {
+    if !rec.is_enabled() {
+        return Ok(());
+    }
+    let window = demos.index.len() / 2;
+    let batch = t.batch(demos, &[window])?;
+    let (input, _) = t.inputs(demos, &batch, step, &mut Rng::stream(0, "record"))?;
+    let pred: Vec<Vec<f32>> = t.net.predict(&input)?.squeeze(0)?.to_vec2()?;
+    let demo: Vec<Vec<f32>> = batch.actions.squeeze(0)?.to_vec2()?;
+    for (h, (p, d)) in pred.iter().zip(&demo).enumerate() {
+        let (p, d) = (t.action_norm.unnormalize(p), t.action_norm.unnormalize(d));
+        for (j, (a, b)) in p.iter().zip(&d).enumerate() {
+            rec.scalar(
+                &format!("actions/step-{step}/predicted/{j}"),
+                h as u64,
+                *a as f64,
+            )?;
+            rec.scalar(
+                &format!("actions/step-{step}/demonstrated/{j}"),
+                h as u64,
+                *b as f64,
+            )?;
+        }
+    }
+    let (Some(module), Some(feats), Some(img)) =
+        (&t.module, &demos.features, demos.first_images.first())
+    else {
         return Ok(());
     };
     let init = t.slot_init(&[demos.episodes[0].1.clone()], 0)?;
