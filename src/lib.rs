@@ -6,12 +6,17 @@
 //! | paper | module |
 //! |---|---|
 //! | §III-A frozen DINOv2 features `F = B(I)`, CLIP text `z_emb`, dense CLIP `F_CLIP` | [`backbones`] |
-//! | shared layers (LayerNorm with gradients, attention, resampling) | [`nn`] |
-//! | image and dataset formats | [`data`] |
-//! | §IV-B simulators (MetaWorld through embedded Python), OOD shifts, instruction nouns (§III-C) | [`envs`] |
+//! | shared layers (LayerNorm with gradients, attention, transformer layer, resampling) | [`nn`] |
+//! | image, dataset and demonstration formats; training windows | [`data`] |
+//! | §III-A the STORM module: noun-initialised slot attention, MLP decoder, `l_rec`, `l_sem`, `l_pen` | [`slots`] |
+//! | §IV-B simulators (MetaWorld, LIBERO through embedded Python), OOD shifts, instruction nouns (§III-C) | [`envs`] |
+//! | the module with its frozen backbones, exported and loaded | [`pipeline`] |
+//! | §III-C the policy: tokens, mask encodings, transformer decoder, GMM / MSE head; the `Policy` trait | [`policy`] |
+//! | §IV object discovery (Table I) and success rates in and out of distribution (Tables II–IV) | [`eval`] |
+//! | stage 1 (§IV-A pre-training) and stage 2 (§III-C joint slot–policy training) | [`train`] |
 //!
-//! Imports point one way: `util` ← `nn`, `data` ← `backbones` ← `cli` (see the README's
-//! architecture section; `tests/layering.rs` enforces it).
+//! Imports point one way, from `util` up to `cli` (see the README's architecture section;
+//! `tests/layering.rs` enforces it).
 
 pub mod backbones;
 pub mod checkpoint;
