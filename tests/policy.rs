@@ -210,7 +210,7 @@ fn the_imitation_loss_never_reaches_the_slot_module_and_refinement_never_reaches
     let opts = PolicyTrainOptions::default();
     let (models, mc, m) = resolve_models(&cfg, &opts, &dev).unwrap();
     let cache = tmp_dir("policy-grad-cache");
-    let demos = load_demos(demos_few(), &cfg, &models, &cache, &dev, true).unwrap();
+    let demos = load_demos(demos_few(), &cfg, &models, &mc, &cache, &dev, true).unwrap();
     let nouns: BTreeMap<String, Vec<String>> = demos
         .episodes
         .iter()

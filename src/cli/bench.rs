@@ -243,7 +243,7 @@ fn policy_step(args: Args, device: &Device) -> Result<()> {
             .cache_dir
             .clone()
             .unwrap_or_else(super::pretrain::default_cache_dir);
-        let demos = policy::load_demos(demos_dir, &cfg, &models, &cache, device, true)?;
+        let demos = policy::load_demos(demos_dir, &cfg, &models, &mc, &cache, device, true)?;
         // Fixed nouns (the benchmark needs no Python): the instruction's own words would be parsed
         // by spaCy in a real run; the count is what costs.
         let nouns = demos

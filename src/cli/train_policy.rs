@@ -112,7 +112,15 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
     };
     let (models, models_cfg, module) = policy::resolve_models(&cfg, &opts, device)?;
     let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
-    let demos = policy::load_demos(&demos_dir, &cfg, &models, &cache_root, device, args.quiet)?;
+    let demos = policy::load_demos(
+        &demos_dir,
+        &cfg,
+        &models,
+        &models_cfg,
+        &cache_root,
+        device,
+        args.quiet,
+    )?;
     // The nouns that condition the slots: spaCy over each instruction, plus "robot arm".
     python::start(venv)?;
     let mut noun_map = BTreeMap::new();

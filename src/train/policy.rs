@@ -160,6 +160,7 @@ pub fn load_demos(
     root: &Path,
     cfg: &PolicyTrainConfig,
     models: &FrozenModels,
+    models_cfg: &ModelsConfig,
     cache_root: &Path,
     device: &Device,
     quiet: bool,
@@ -278,7 +279,7 @@ pub fn load_demos(
             "kind": "stage2-frames", "camera": camera,
             "dinov2": models.dinov2_weights.fingerprint()?, "clip": models.clip_weights.fingerprint()?,
             "image_size": models.grid, "clip_size": models.clip_size,
-            "pos_interp": format!("{:?}", models.dinov2.cfg.hidden_size),
+            "dense": models_cfg.dense, "pos_interp": models_cfg.pos_interp,
             "demos": root.canonicalize().unwrap_or_else(|_| root.to_path_buf()).display().to_string(),
         });
         let mut cache = FeatureCache::open(cache_root, &key)?;
@@ -292,7 +293,7 @@ pub fn load_demos(
         let with_clip = vk.uses_slots();
         cache.fill(
             &frame_ids,
-            cfg.models.as_ref().map_or(16, |m| m.feature_batch),
+            models_cfg.feature_batch,
             |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
                 let imgs: Vec<&RgbImage> = chunk.iter().map(|id| &images_by_id[id]).collect();
                 let dino = models.dinov2_features(&imgs, device)?;
@@ -604,12 +605,7 @@ impl Trainer {
             .iter()
             .map(|i| select_nouns(&self.nouns[i], k, &mut rng).names)
             .collect();
-        let e = self
-            .task_emb
-            .values()
-            .next()
-            .expect("an instruction")
-            .dim(0)?;
+        let e = self.slots_cfg.as_ref().expect("slot module").text_dim;
         Ok(SlotInit::from_nouns(
             &chosen,
             k,
