@@ -164,35 +164,7 @@ fn demos_few() -> &'static Path {
 /// A stage-1 module on the fixture backbones (a few steps on synthetic scenes).
 fn module() -> &'static Path {
     static D: OnceLock<PathBuf> = OnceLock::new();
-    D.get_or_init(|| {
-        let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("policy-module");
-        let _ = std::fs::remove_dir_all(&root);
-        let synth = root.join("synth");
-        run(&[
-            "synth",
-            "--out",
-            synth.to_str().unwrap(),
-            "--images",
-            "48",
-            "--size",
-            "128",
-        ]);
-        let out = root.join("run");
-        std::env::set_current_dir(repo()).unwrap();
-        run(&[
-            "pretrain",
-            "--config",
-            repo().join("configs/pretrain-cpu.toml").to_str().unwrap(),
-            "--data",
-            synth.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--steps",
-            "20",
-            "--quiet",
-        ]);
-        out
-    })
+    D.get_or_init(|| pretrained("module", "configs/pretrain-cpu.toml", "20"))
 }
 
 #[test]
@@ -503,7 +475,7 @@ fn a_state_policy_solves_drawer_open_on_unseen_seeds() {
 }
 
 /// A stage-1 module from `config` (a few steps on synthetic scenes).
-fn pretrained(name: &str, config: &str) -> PathBuf {
+fn pretrained(name: &str, config: &str, steps: &str) -> PathBuf {
     let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("policy-{name}"));
     let _ = std::fs::remove_dir_all(&root);
     let synth = root.join("synth");
@@ -527,7 +499,7 @@ fn pretrained(name: &str, config: &str) -> PathBuf {
         "--out",
         out.to_str().unwrap(),
         "--steps",
-        "10",
+        steps,
         "--quiet",
     ]);
     out
@@ -537,7 +509,7 @@ fn pretrained(name: &str, config: &str) -> PathBuf {
 fn every_visual_model_trains_and_storm_and_blind_policies_play_through_rollout() {
     let root = tmp_dir("policy-e2e");
     let m = module().to_str().unwrap().to_string();
-    let dino = pretrained("dinosaur", "configs/pretrain-dinosaur-cpu.toml");
+    let dino = pretrained("dinosaur", "configs/pretrain-dinosaur-cpu.toml", "10");
     let d = dino.to_str().unwrap().to_string();
     let runs: [(&str, Vec<&str>); 7] = [
         ("storm", vec!["--module", &m]),
