@@ -377,4 +377,20 @@ fn record_keeps_the_first_episodes_as_mp4() {
     // An ISO media file: an `ftyp` box first.
     assert_eq!(&bytes[4..8], b"ftyp", "{}", mp4.display());
     assert!(bytes.len() > 1000);
+    // A rerun build also keeps it as a recording next to the MP4; the default build writes none
+    // and says nothing of one.
+    let rec = &with[0]["recording"];
+    if cfg!(feature = "rerun") {
+        let rrd = d.join(rec.as_str().expect("a recording"));
+        assert_eq!(rrd.extension().unwrap(), "rrd");
+        assert_eq!(
+            &std::fs::read(&rrd).unwrap()[..4],
+            b"RRF2",
+            "{}",
+            rrd.display()
+        );
+    } else {
+        assert!(rec.is_null(), "{rec}");
+        assert!(!mp4.with_extension("rrd").exists());
+    }
 }

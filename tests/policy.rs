@@ -597,8 +597,35 @@ fn every_visual_model_trains_and_storm_and_blind_policies_play_through_rollout()
         a.extend_from_slice(extra);
         storm(&a)
     };
-    let (ok, _, err) = eval(&policy, &ev, &[]);
+    let (ok, _, err) = eval(&policy, &ev, &["--record", "1"]);
     assert!(ok, "{err}");
+    // --record keeps episode 0 of each setting; a rerun build adds its recording, the slot
+    // masks drawn over the frames (read back with scripts/inspect-rrd.py: README).
+    let recs = read_jsonl(&ev.join("episodes.jsonl"));
+    let kept: Vec<_> = recs.iter().filter(|r| !r["video"].is_null()).collect();
+    assert_eq!(kept.len(), 2, "{recs:?}");
+    for r in kept {
+        assert!(ev.join(r["video"].as_str().unwrap()).is_file());
+        assert_eq!(r["recording"].is_string(), cfg!(feature = "rerun"), "{r}");
+    }
+    // storm rollout --rerun is refused by a build without rerun before any episode runs.
+    if !cfg!(feature = "rerun") {
+        let (ok, _, err) = storm(&[
+            "rollout",
+            "--task",
+            "drawer-open-v3",
+            "--policy",
+            policy.to_str().unwrap(),
+            "--episodes",
+            "1",
+            "--rerun",
+            root.join("rrd").to_str().unwrap(),
+            "--log",
+            root.join("rrd.jsonl").to_str().unwrap(),
+        ]);
+        assert!(!ok && err.contains("--features rerun"), "{err}");
+        assert!(!root.join("rrd.jsonl").exists(), "nothing ran");
+    }
     let r: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(ev.join("results.json")).unwrap()).unwrap();
     assert_eq!(r["name"], "storm");
@@ -662,4 +689,67 @@ fn every_config_in_configs_loads_and_validates() {
         c.optim.adamw.weight_decay, 0.0,
         "CTRL-O trains stage 1 without weight decay"
     );
+}
+
+#[test]
+fn a_slot_policy_shows_recordings_the_slot_masks_of_the_frame_it_encoded() {
+    use storm::envs::{python, EpisodeSpec, Shift};
+    use storm::eval::rollout::{play_episode, EpisodeOptions};
+    use storm::eval::sim::SimSettings;
+    use storm::policy::rollout::LearnedPolicy;
+    use storm::policy::Policy;
+
+    let out = tmp_dir("policy-slot-view").join("storm");
+    let m = module().to_str().unwrap().to_string();
+    train_policy(
+        &out,
+        demos_few(),
+        &["--visual", "storm", "--module", &m, "--steps", "4"],
+    );
+    let mut policy = LearnedPolicy::load(&out, &Device::Cpu).unwrap();
+    let camera = policy.info().camera.clone();
+    let k = policy.info().slots.as_ref().unwrap().num_slots;
+    python::start(None).expect("venv from scripts/setup-python.sh");
+    let settings = SimSettings::resolve(
+        "metaworld",
+        None,
+        Some(std::slice::from_ref(&camera)),
+        Some(112),
+        None,
+        Some(12),
+    )
+    .unwrap();
+    let mut sim = settings.build("drawer-open-v3").unwrap();
+    assert!(policy.slot_view().is_none(), "nothing encoded yet");
+    let spec = EpisodeSpec {
+        seed: 100_000,
+        shift: Shift::None,
+    };
+    let opts = EpisodeOptions::default();
+    let o = play_episode(sim.env(), &mut policy, &spec, &opts, |_| {}).unwrap();
+    assert_eq!(o.steps, 12);
+    // Open-loop chunks of 10: the network was queried at steps 0 and 10; the view is step 10's.
+    let v = policy
+        .slot_view()
+        .expect("a slot policy has a view")
+        .clone();
+    assert_eq!(v.step, 10);
+    assert_eq!(v.num_slots(), k);
+    assert_eq!((v.grid_h, v.grid_w), (8, 8), "112 px / 14 px patches");
+    assert_eq!(v.masks.len(), k * 64);
+    // Slot attention normalises over the slots: every patch's masks sum to one.
+    for p in 0..64 {
+        let s: f32 = (0..k).map(|s| v.masks[s * 64 + p]).sum();
+        assert!((s - 1.0).abs() < 1e-4, "patch {p}: {s}");
+    }
+    // The slots are named by the instruction's nouns, "robot arm" among them.
+    assert!(v.labels.iter().any(|l| l == "robot arm"), "{:?}", v.labels);
+    // Resized onto the frame, as a recording draws them, they still sum to one per pixel.
+    let big = v.resized(112, 112).unwrap();
+    assert_eq!(big.len(), k * 112 * 112);
+    let s: f32 = (0..k).map(|s| big[s * 112 * 112 + 5000]).sum();
+    assert!((s - 1.0).abs() < 1e-4, "{s}");
+    // A new episode starts without a view.
+    policy.reset("open the drawer", 1).unwrap();
+    assert!(policy.slot_view().is_none());
 }

@@ -277,6 +277,7 @@ fn demo(
         keep_frames: true,
         video_camera: None,
         masks: args.masks,
+        recording: None,
     };
     let mut failed_seeds = Vec::new();
     for attempt in 0..args.max_attempts {

@@ -89,6 +89,10 @@ pub struct Args {
     /// JSON-lines results: one line per episode, then a summary line.
     #[arg(long)]
     pub log: Option<PathBuf>,
+    /// A rerun recording per episode in this folder (`episode-<k>.rrd`: the first camera's
+    /// frames with the policy's slot masks over them); needs a `--features rerun` build.
+    #[arg(long)]
+    pub rerun: Option<PathBuf>,
     #[command(flatten)]
     pub python: super::PythonArgs,
     #[command(flatten)]
@@ -118,6 +122,10 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
             args.env,
             ENVS.join(" or ")
         );
+    }
+    if let Some(dir) = &args.rerun {
+        // Before any episode runs: a build without rerun cannot honour the flag.
+        crate::viz::ensure_built(dir)?;
     }
     let learned = learned_info(&args.policy)?;
     if let Some(info) = &learned {
@@ -167,17 +175,21 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
     bar.set_message(task.clone());
     let t0 = Instant::now();
     let mut successes = 0usize;
-    let opts = EpisodeOptions {
-        stop_at_success: args.stop_at_success,
-        keep_frames: args.out.is_some(),
-        video_camera: None,
-        masks: args.masks,
-    };
     for k in 0..args.episodes {
         let seed = args.seed_base + k as u64;
         let spec = EpisodeSpec {
             seed,
             shift: args.shift,
+        };
+        let opts = EpisodeOptions {
+            stop_at_success: args.stop_at_success,
+            keep_frames: args.out.is_some(),
+            video_camera: args.rerun.as_ref().map(|_| render.cameras[0].clone()),
+            masks: args.masks,
+            recording: args
+                .rerun
+                .as_ref()
+                .map(|d| d.join(format!("episode-{k:03}.rrd"))),
         };
         let out = play_episode(sim.env(), policy.as_mut(), &spec, &opts, |_| {})?;
         successes += out.success as usize;

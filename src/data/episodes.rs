@@ -445,15 +445,28 @@ fn le_bytes<T: Copy, const N: usize>(v: &[T], to: impl Fn(T) -> [u8; N]) -> Vec<
     v.iter().flat_map(|&x| to(x)).collect()
 }
 
-/// Add u8 frames `name` of `shape` as `name.png` + `name.png_offsets` (module doc). Any per-frame
-/// u8 tensor can go this way; its name and shape go into the header's `storm.frames` map, which
-/// is all [`EpisodeStore::load`] needs to restore it.
-fn push_frames(
-    tensors: &mut Vec<(String, Raw<'_>)>,
-    name: &str,
-    data: &[u8],
+/// Add u8 frames `name` of `shape`: with `compress` (format 2) as `name.png` + `name.png_offsets`
+/// (module doc), their name and shape noted in `compressed` (the header's `storm.frames` map,
+/// which is all [`EpisodeStore::load`] needs to restore them); otherwise raw (format 1).
+fn push_u8_frames<'a>(
+    tensors: &mut Vec<(String, Raw<'a>)>,
+    compressed: &mut BTreeMap<String, Vec<usize>>,
+    compress: bool,
+    name: String,
+    data: &'a [u8],
     shape: &[usize],
 ) -> Result<(), super::frames::FramesError> {
+    if !compress {
+        tensors.push((
+            name,
+            Raw {
+                dtype: safetensors::Dtype::U8,
+                shape: shape.to_vec(),
+                data: data.into(),
+            },
+        ));
+        return Ok(());
+    }
     let enc = super::frames::encode(data, shape)?;
     tensors.push((
         format!("{name}.png"),
@@ -471,6 +484,7 @@ fn push_frames(
             data: le_bytes(&enc.offsets, i64::to_le_bytes).into(),
         },
     ));
+    compressed.insert(name, shape.to_vec());
     Ok(())
 }
 
@@ -629,27 +643,23 @@ impl EpisodeWriter {
         let mut tensors: Vec<(String, Raw)> = Vec::new();
         let mut compressed: BTreeMap<String, Vec<usize>> = BTreeMap::new();
         let (h, w) = buffer.image_hw.unwrap_or((0, 0));
+        // u8 frames (images, instance masks): PNG per frame from format 2 on, raw before.
+        let compress = self.info.format_version >= 2;
+        let frames_err = |source| EpisodeError::Frames {
+            path: path.clone(),
+            source,
+        };
         for (cam, data) in buffer.cameras.iter().zip(&buffer.images) {
             let name = format!("observation.images.{cam}");
-            let shape = vec![t, h, w, 3];
-            if self.info.format_version >= 2 {
-                push_frames(&mut tensors, &name, data, &shape).map_err(|source| {
-                    EpisodeError::Frames {
-                        path: path.clone(),
-                        source,
-                    }
-                })?;
-                compressed.insert(name, shape);
-            } else {
-                tensors.push((
-                    name,
-                    Raw {
-                        dtype: Dtype::U8,
-                        shape,
-                        data: data.as_slice().into(),
-                    },
-                ));
-            }
+            push_u8_frames(
+                &mut tensors,
+                &mut compressed,
+                compress,
+                name,
+                data,
+                &[t, h, w, 3],
+            )
+            .map_err(frames_err)?;
         }
         let mut add = |name: &str, dtype, shape: Vec<usize>, data: Vec<u8>| {
             tensors.push((
@@ -704,28 +714,18 @@ impl EpisodeWriter {
             vec![t],
             le_bytes(&timestamp, f32::to_le_bytes),
         );
+        // Entity ids compress far better than the frames (large uniform regions).
         for (cam, data) in buffer.cameras.iter().zip(&buffer.masks) {
             let name = format!("observation.masks.{cam}");
-            let shape = vec![t, h, w];
-            if self.info.format_version >= 2 {
-                // Entity ids compress far better than the frames (large uniform regions).
-                push_frames(&mut tensors, &name, data, &shape).map_err(|source| {
-                    EpisodeError::Frames {
-                        path: path.clone(),
-                        source,
-                    }
-                })?;
-                compressed.insert(name, shape);
-            } else {
-                tensors.push((
-                    name,
-                    Raw {
-                        dtype: Dtype::U8,
-                        shape,
-                        data: data.as_slice().into(),
-                    },
-                ));
-            }
+            push_u8_frames(
+                &mut tensors,
+                &mut compressed,
+                compress,
+                name,
+                data,
+                &[t, h, w],
+            )
+            .map_err(frames_err)?;
         }
         let mut header = HashMap::from([(
             "storm".to_string(),

@@ -146,6 +146,10 @@ pub enum EvalError {
     },
     #[error("{0}")]
     Worker(String),
+    #[error(transparent)]
+    Viz(#[from] crate::viz::VizError),
+    #[error(transparent)]
+    Tensor(#[from] candle_core::Error),
 }
 
 impl EvalError {

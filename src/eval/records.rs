@@ -186,6 +186,10 @@ pub struct EpisodeRecord {
     pub failure: Option<String>,
     /// The MP4 of this episode, relative to the evaluation folder.
     pub video: Option<String>,
+    /// Its rerun recording (frames with the slot masks over them), relative to the folder; only
+    /// a `rerun` build writes one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub recording: Option<String>,
     pub worker: usize,
 }
 
@@ -216,6 +220,7 @@ impl EpisodeRecord {
             wall_s: 0.0,
             failure: Some(why),
             video: None,
+            recording: None,
             worker,
         }
     }

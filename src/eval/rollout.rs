@@ -5,6 +5,7 @@
 //! counts as solved from the first step at which the simulator reports success, and with
 //! `stop_at_success` it ends there, as LeRobot's and LIBERO's evaluations end it.
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use serde_json::Value;
@@ -12,7 +13,8 @@ use serde_json::Value;
 use super::EvalError;
 use crate::data::episodes::{EpisodeBuffer, Image};
 use crate::envs::{Env, EpisodeSpec, Frame};
-use crate::policy::Policy;
+use crate::policy::{Policy, SlotView};
+use crate::viz::Recorder;
 
 #[derive(Debug, Clone, Default)]
 pub struct EpisodeOptions {
@@ -25,6 +27,9 @@ pub struct EpisodeOptions {
     pub video_camera: Option<String>,
     /// With `keep_frames`: also record each frame's instance masks (`collect/rollout --masks`).
     pub masks: bool,
+    /// Write a rerun recording here (a `rerun` build): the video camera's frames with the
+    /// policy's slot masks drawn over them ([`Policy::slot_view`]), and the success flag.
+    pub recording: Option<PathBuf>,
 }
 
 /// What one episode gave.
@@ -86,6 +91,7 @@ pub fn play_episode(
         Ok(())
     };
     keep_video(&obs.frame, &mut video)?;
+    let rec = EpisodeRecording::open(opts)?;
     let entities = match (opts.masks, opts.keep_frames) {
         (true, true) => Some(env.mask_entities()?),
         (true, false) => {
@@ -105,6 +111,9 @@ pub fn play_episode(
             None => None,
         };
         let action = policy.act(&obs)?;
+        if let Some(r) = &rec {
+            r.frame(steps, &obs.frame, policy.slot_view())?;
+        }
         let step = env.step(&action)?;
         if let Some(b) = buffer.as_mut() {
             b.push(&obs.frame, &action, step.reward, step.success_now)?;
@@ -116,11 +125,17 @@ pub fn play_episode(
         if step.success && success_step.is_none() {
             success_step = Some(steps - 1);
         }
+        if let Some(r) = &rec {
+            r.success(steps - 1, step.success)?;
+        }
         obs = step.observation;
         keep_video(&obs.frame, &mut video)?;
         if step.done || (opts.stop_at_success && step.success) {
             break;
         }
+    }
+    if let Some(r) = &rec {
+        r.rec.flush()?;
     }
     Ok(Outcome {
         spec: spec.clone(),
@@ -169,4 +184,61 @@ pub fn learned_info(policy: &str) -> Result<Option<crate::policy::export::Policy
         )));
     }
     Ok(Some(crate::policy::export::PolicyInfo::read(dir)?))
+}
+
+/// One episode's rerun recording: per step, the camera frame the action was chosen on
+/// (`episode/<camera>`), the policy's slot masks resized onto it as a segmentation image whose
+/// classes are the slots' nouns (`episode/<camera>/slots`, drawn over the frame in rerun's 2D
+/// view), and the latched success flag (`episode/success`).
+struct EpisodeRecording {
+    rec: Recorder,
+    camera: String,
+    /// The step of the last slot view logged: a view is logged once, when the policy encodes.
+    logged: std::cell::Cell<Option<usize>>,
+}
+
+impl EpisodeRecording {
+    fn open(opts: &EpisodeOptions) -> Result<Option<Self>, EvalError> {
+        let Some(path) = &opts.recording else {
+            return Ok(None);
+        };
+        let camera = opts.video_camera.clone().ok_or_else(|| {
+            EvalError::Usage("a recording draws the video camera: set video_camera".into())
+        })?;
+        let rec = Recorder::to_file(Some(path), "storm-eval")?;
+        Ok(Some(Self {
+            rec,
+            camera,
+            logged: std::cell::Cell::new(None),
+        }))
+    }
+
+    fn entity(&self) -> String {
+        format!("episode/{}", self.camera)
+    }
+
+    fn frame(&self, t: usize, frame: &Frame, view: Option<&SlotView>) -> Result<(), EvalError> {
+        let Some(img) = frame.images.iter().find(|i| i.camera == self.camera) else {
+            return Ok(());
+        };
+        let (h, w) = (img.height, img.width);
+        self.rec.image(&self.entity(), t as u64, &img.rgb, h, w)?;
+        if let Some(v) = view.filter(|v| self.logged.get() != Some(v.step)) {
+            let slots = format!("{}/slots", self.entity());
+            if self.logged.get().is_none() {
+                self.rec.legend(&slots, &v.labels)?;
+            }
+            let masks = v.resized(h, w)?;
+            self.rec
+                .masks(&slots, v.step as u64, &masks, v.num_slots(), h, w)?;
+            self.logged.set(Some(v.step));
+        }
+        Ok(())
+    }
+
+    fn success(&self, t: usize, success: bool) -> Result<(), EvalError> {
+        self.rec
+            .scalar("episode/success", t as u64, if success { 1.0 } else { 0.0 })?;
+        Ok(())
+    }
 }

@@ -104,6 +104,9 @@ pub fn serve(dir: &Path, worker: usize, make_policy: &PolicyFactory) -> Result<(
                 keep_frames: false,
                 video_camera: job.video.then(|| m.sim.render.cameras[0].clone()),
                 masks: false,
+                // A rerun build records the kept episodes with the slot masks over the frames.
+                recording: (job.video && cfg!(feature = "rerun"))
+                    .then(|| dir.join(recording_path(item))),
             };
             let spec = crate::envs::EpisodeSpec {
                 seed: item.seed,
@@ -123,6 +126,7 @@ pub fn serve(dir: &Path, worker: usize, make_policy: &PolicyFactory) -> Result<(
             } else {
                 None
             };
+            let recording = opts.recording.as_ref().map(|_| recording_path(item));
             Ok(EpisodeRecord {
                 task: item.task.clone(),
                 shift: item.shift,
@@ -138,6 +142,7 @@ pub fn serve(dir: &Path, worker: usize, make_policy: &PolicyFactory) -> Result<(
                 failure: (!out.success)
                     .then(|| format!("no success within the horizon ({} steps)", out.steps)),
                 video,
+                recording,
                 worker,
             })
         })();
@@ -156,8 +161,17 @@ pub fn serve(dir: &Path, worker: usize, make_policy: &PolicyFactory) -> Result<(
 
 /// `videos/<task>/<shift>/episode-<k>.mp4` (`:` of a shift name becomes `-`).
 pub fn video_path(item: &GridItem) -> String {
+    format!("{}.mp4", episode_stem(item))
+}
+
+/// `videos/<task>/<shift>/episode-<k>.rrd`, next to the episode's MP4.
+pub fn recording_path(item: &GridItem) -> String {
+    format!("{}.rrd", episode_stem(item))
+}
+
+fn episode_stem(item: &GridItem) -> String {
     format!(
-        "videos/{}/{}/episode-{:03}.mp4",
+        "videos/{}/{}/episode-{:03}",
         item.task,
         item.shift.to_string().replace(':', "-"),
         item.episode

@@ -37,6 +37,43 @@ pub trait Policy {
     fn reset(&mut self, instruction: &str, seed: u64) -> Result<(), PolicyError>;
     /// The action to apply now (the env's action size).
     fn act(&mut self, obs: &Observation) -> Result<Vec<f32>, PolicyError>;
+    /// What the policy's slots looked at in the newest frame it encoded, for recordings
+    /// (`storm eval --record` in a rerun build). `None` for policies without slots.
+    fn slot_view(&self) -> Option<&SlotView> {
+        None
+    }
+}
+
+/// The slot-attention masks of one encoded frame: the masks the paper's Table I protocol scores,
+/// and what the policy's slot tokens pool. `masks` is `(K, grid_h, grid_w)` row-major on the
+/// backbone's patch grid; `labels[k]` names slot `k` (its noun, or `slot k` when unconditioned).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SlotView {
+    /// The episode step (index of the action about to be chosen) whose frame was encoded.
+    pub step: usize,
+    pub masks: Vec<f32>,
+    pub grid_h: usize,
+    pub grid_w: usize,
+    pub labels: Vec<String>,
+}
+
+impl SlotView {
+    pub fn num_slots(&self) -> usize {
+        self.labels.len()
+    }
+
+    /// The masks bilinearly resized to `(K, h, w)` (the frame's size), as discovery resizes them.
+    pub fn resized(&self, h: usize, w: usize) -> candle_core::Result<Vec<f32>> {
+        let k = self.num_slots();
+        let t = candle_core::Tensor::from_slice(
+            &self.masks,
+            (1, k, self.grid_h, self.grid_w),
+            &candle_core::Device::Cpu,
+        )?;
+        crate::nn::interp::resize(&t, h, w, crate::nn::interp::Filter::Bilinear)?
+            .flatten_all()?
+            .to_vec1::<f32>()
+    }
 }
 
 #[derive(Debug, thiserror::Error)]

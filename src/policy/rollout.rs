@@ -17,7 +17,7 @@ use super::export::PolicyInfo;
 use super::mask_encoding::MaskEncoder;
 use super::net::{PolicyInput, PolicyNet};
 use super::visual::{pooled_patches, state_tokens, VisualKind, STATE_TOKEN, STATE_TOKENS};
-use super::{Observation, Policy, PolicyError};
+use super::{Observation, Policy, PolicyError, SlotView};
 use crate::checkpoint::load_varmap;
 use crate::data::image::RgbImage;
 use crate::data::nouns_select::select_nouns;
@@ -58,6 +58,9 @@ pub struct LearnedPolicy {
     /// Temporal ensembling: predictions (normalised) for future steps, keyed by absolute step.
     ensemble: BTreeMap<usize, Vec<Vec<f32>>>,
     t: usize,
+    /// Slot `k`'s name this episode (its noun, or `slot k`), and the masks of the newest frame.
+    slot_labels: Vec<String>,
+    view: Option<SlotView>,
     /// Network queries since the last reset (for tests and benchmarks).
     pub queries: usize,
 }
@@ -120,6 +123,8 @@ impl LearnedPolicy {
             queue: VecDeque::new(),
             ensemble: BTreeMap::new(),
             t: 0,
+            slot_labels: Vec::new(),
+            view: None,
             queries: 0,
         })
     }
@@ -183,18 +188,16 @@ impl LearnedPolicy {
         })
     }
 
-    /// Visual tokens `(1, V, C)` of one frame.
-    fn encode(&mut self, f: &HistFrame) -> Result<Option<Tensor>, PolicyError> {
+    /// Visual tokens `(1, V, C)` of one frame, and for slot models its slot-attention masks
+    /// `(1, K, N)`.
+    fn encode(&mut self, f: &HistFrame) -> Result<(Option<Tensor>, Option<Tensor>), PolicyError> {
         let vk = self.info.policy.visual;
         Ok(match vk {
-            VisualKind::None => None,
+            VisualKind::None => (None, None),
             VisualKind::State => {
                 let s = state_tokens(&f.state).map_err(PolicyError::Usage)?;
-                Some(Tensor::from_vec(
-                    s,
-                    (1, STATE_TOKENS, STATE_TOKEN),
-                    &self.device,
-                )?)
+                let t = Tensor::from_vec(s, (1, STATE_TOKENS, STATE_TOKEN), &self.device)?;
+                (Some(t), None)
             }
             _ => {
                 let img = f.image.as_ref().expect("image kept for visual models");
@@ -203,17 +206,14 @@ impl LearnedPolicy {
                     .dinov2_features(&[img], &self.device)
                     .map_err(|e| PolicyError::Usage(e.to_string()))?;
                 if vk == VisualKind::Dinov2 {
-                    Some(pooled_patches(
-                        &feats,
-                        self.models.grid,
-                        self.info.policy.dinov2_grid,
-                    )?)
+                    let t = pooled_patches(&feats, self.models.grid, self.info.policy.dinov2_grid)?;
+                    (Some(t), None)
                 } else {
                     let module = self.module.as_ref().expect("slot module");
                     let init = self.init.as_ref().expect("reset first");
                     let (slots, masks) = module.encode(&feats, init, &mut self.noise)?;
                     let code = self.mask_encoder.forward(&masks)?;
-                    Some(Tensor::cat(&[slots, code], 2)?)
+                    (Some(Tensor::cat(&[slots, code], 2)?), Some(masks))
                 }
             }
         })
@@ -232,7 +232,18 @@ impl LearnedPolicy {
                         tokens: None,
                     },
                 );
-                let tokens = self.encode(&f)?;
+                let (tokens, masks) = self.encode(&f)?;
+                // The newest frame is encoded at every query: its masks are the current view.
+                if let (Some(m), true) = (masks, i + 1 == self.history.len()) {
+                    let (gh, gw) = self.models.grid;
+                    self.view = Some(SlotView {
+                        step: self.t,
+                        masks: m.flatten_all()?.to_vec1::<f32>()?,
+                        grid_h: gh,
+                        grid_w: gw,
+                        labels: self.slot_labels.clone(),
+                    });
+                }
                 self.history[i] = HistFrame { tokens, ..f };
             }
         }
@@ -280,6 +291,14 @@ impl Policy for LearnedPolicy {
         if let Some(s) = &self.info.slots {
             let nouns = self.nouns(instruction)?;
             let chosen = select_nouns(&nouns, s.num_slots, &mut noun_rng(seed, 0)).names;
+            self.slot_labels = (0..s.num_slots)
+                .map(|k| {
+                    chosen
+                        .get(k)
+                        .cloned()
+                        .unwrap_or_else(|| format!("slot {k}"))
+                })
+                .collect();
             self.init = Some(
                 self.models
                     .noun_init(&[chosen], s.num_slots, &self.device)
@@ -291,6 +310,7 @@ impl Policy for LearnedPolicy {
         self.queue.clear();
         self.ensemble.clear();
         self.t = 0;
+        self.view = None;
         self.queries = 0;
         Ok(())
     }
@@ -348,6 +368,10 @@ impl Policy for LearnedPolicy {
         };
         self.t += 1;
         Ok(norm.unnormalize(&action))
+    }
+
+    fn slot_view(&self) -> Option<&SlotView> {
+        self.view.as_ref()
     }
 }
 

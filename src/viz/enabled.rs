@@ -64,6 +64,17 @@ impl Inner {
         self.rec.log(entity, &seg).map_err(e)
     }
 
+    pub(super) fn legend(&self, entity: &str, labels: &[String]) -> Result<(), VizError> {
+        let classes: Vec<rerun::datatypes::ClassDescriptionMapElem> = labels
+            .iter()
+            .enumerate()
+            .map(|(k, l)| (k as u16, l.as_str()).into())
+            .collect();
+        self.rec
+            .log_static(entity, &rerun::AnnotationContext::new(classes))
+            .map_err(e)
+    }
+
     pub(super) fn flush(&self) -> Result<(), VizError> {
         self.rec.flush_blocking().map_err(e)
     }

@@ -36,6 +36,18 @@ use enabled::Inner;
 #[cfg(not(feature = "rerun"))]
 struct Inner;
 
+/// `Ok` in a `rerun` build; otherwise the error a recording at `path` would give, so that a
+/// command can refuse `--rerun` before it does any work.
+pub fn ensure_built(path: &Path) -> Result<(), VizError> {
+    if cfg!(feature = "rerun") {
+        Ok(())
+    } else {
+        Err(VizError::NotBuilt {
+            path: path.to_path_buf(),
+        })
+    }
+}
+
 /// A recording handle; `Recorder::disabled()` logs nothing.
 pub struct Recorder {
     inner: Option<Inner>,
@@ -113,6 +125,19 @@ impl Recorder {
             Some(i) => i.labels(entity, step, &argmax_labels(masks, k, h, w), h, w),
             _ => {
                 let _ = (entity, step, masks, k, h, w);
+                Ok(())
+            }
+        }
+    }
+
+    /// Names for the classes of a segmentation entity (slot `k` → `labels[k]`), logged once as
+    /// static data so that every frame's masks show the slots' nouns.
+    pub fn legend(&self, entity: &str, labels: &[String]) -> Result<(), VizError> {
+        match &self.inner {
+            #[cfg(feature = "rerun")]
+            Some(i) => i.legend(entity, labels),
+            _ => {
+                let _ = (entity, labels);
                 Ok(())
             }
         }
