@@ -338,3 +338,198 @@ fn cpu_config_learns_on_synth_scenes() {
     assert_eq!(paper["discovery"]["protocol"], "full");
     assert!(paper["fg_ari"].as_f64().is_some(), "{paper}");
 }
+
+/// `data.format = "episodes"` through the binary on real MetaWorld demonstrations (two tasks in
+/// distribution and one shifted folder, mixed): every `frame_stride`-th frame is a scene, the
+/// slots are conditioned on each instruction's nouns + "robot arm" (the text cache then holds
+/// exactly those nouns), a few steps train; a folder without episodes, a folder that is no
+/// dataset and an episode without frames are refused naming the file.
+#[test]
+fn episodes_format_trains_on_collected_frames_and_refuses_bad_folders() {
+    let root = tmp_dir("pretrain-episodes");
+    let s = |p: &std::path::Path| p.display().to_string();
+    let (id, dark) = (root.join("id"), root.join("dark"));
+    for (out, tasks, shift) in [
+        (&id, "reach-v3,drawer-open-v3", "none"),
+        (&dark, "drawer-open-v3", "lighting:dark"),
+    ] {
+        let (ok, _, err) = common::storm(&[
+            "collect",
+            "--tasks",
+            tasks,
+            "--episodes",
+            "1",
+            "--size",
+            "112",
+            "--shift",
+            shift,
+            "--out",
+            &s(out),
+        ]);
+        assert!(ok, "collect: {err}");
+    }
+    let stride = 20;
+    let mut frames = 0;
+    for d in [&id, &dark] {
+        let store = storm::data::episodes::EpisodeStore::open(d).unwrap();
+        frames += store
+            .entries
+            .iter()
+            .map(|e| e.meta.length.div_ceil(stride))
+            .sum::<usize>();
+    }
+    let text = format!(
+        r#"
+[data]
+format = "episodes"
+frame_stride = {stride}
+val_images = 2
+
+[models]
+dinov2 = "{d}"
+clip = "{c}"
+tokenizer = "{t}"
+image_size = 112
+
+[slots]
+num_slots = 4
+slot_dim = 32
+iterations = 2
+decoder_hidden = [64]
+mlp_factor = 2
+conditioning = "nouns"
+
+[optim]
+batch_size = 4
+steps = 3
+clip_grad = 1.0
+[optim.schedule]
+lr = 1e-3
+warmup_steps = 1
+
+[run]
+seed = 0
+checkpoint_every = 3
+validate_every = 3
+cache_dir = "{cache}"
+"#,
+        d = fixture("dinov2-tiny").display(),
+        c = fixture("clip-tiny").display(),
+        t = fixture("clip-tokenizer").display(),
+        cache = root.join("cache").display()
+    );
+    let cfg = root.join("episodes.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let data = format!("{},{}", s(&id), s(&dark));
+    let run = root.join("run");
+    let (ok, stdout, err) = common::storm(&[
+        "pretrain",
+        "--config",
+        &s(&cfg),
+        "--data",
+        &data,
+        "--out",
+        &s(&run),
+        "--quiet",
+    ]);
+    assert!(ok, "pretrain: {err}");
+    assert!(
+        stdout.contains(&format!(
+            "3 steps, {} train / 2 held-out images",
+            frames - 2
+        )),
+        "{stdout}"
+    );
+    let steps: Vec<f64> = common::read_jsonl(&run.join("metrics.jsonl"))
+        .iter()
+        .filter_map(|v| v.get("loss").and_then(|l| l.as_f64()))
+        .collect();
+    assert_eq!(steps.len(), 3);
+    assert!(steps.iter().all(|l| l.is_finite()), "{steps:?}");
+    assert!(run.join("module.safetensors").is_file());
+    // The nouns the slots were conditioned on are the instructions' (spaCy) + "robot arm".
+    let (ok, want, err) = common::storm(&[
+        "nouns",
+        "reach the goal with the gripper",
+        "open the drawer",
+    ]);
+    assert!(ok, "{err}");
+    let mut want: Vec<&str> = want.lines().filter(|l| !l.is_empty()).collect();
+    want.sort();
+    want.dedup();
+    assert!(
+        want.contains(&"drawer") && want.contains(&"robot arm"),
+        "{want:?}"
+    );
+    let (ok, out, err) = common::storm(&["cache", "--config", &s(&cfg), "--data", &data]);
+    assert!(ok, "cache: {err}");
+    assert!(
+        out.contains(&format!("{frames} images (0 computed now"))
+            && out.contains(&format!("{} nouns", want.len())),
+        "{out}"
+    );
+
+    // Bad input, refused before anything is written.
+    let pretrain_on = |data: &std::path::Path| {
+        let out = root.join(format!(
+            "bad-{}",
+            data.file_name().unwrap().to_string_lossy()
+        ));
+        let (ok, _, err) = common::storm(&[
+            "pretrain",
+            "--config",
+            &s(&cfg),
+            "--data",
+            &s(data),
+            "--out",
+            &s(&out),
+            "--quiet",
+        ]);
+        assert!(!ok);
+        assert!(!out.join("module.safetensors").exists());
+        err
+    };
+    let not_dataset = root.join("plain");
+    std::fs::create_dir_all(&not_dataset).unwrap();
+    let err = pretrain_on(&not_dataset);
+    assert!(
+        err.contains("not a `storm collect` folder") && err.contains("plain"),
+        "{err}"
+    );
+    let empty = root.join("empty");
+    std::fs::create_dir_all(empty.join("meta")).unwrap();
+    std::fs::copy(id.join("meta/info.json"), empty.join("meta/info.json")).unwrap();
+    let err = pretrain_on(&empty);
+    assert!(
+        err.contains("no episodes") && err.contains("empty"),
+        "{err}"
+    );
+    // An episode file whose header is valid but which holds no frame.
+    let hollow = root.join("hollow");
+    std::fs::create_dir_all(hollow.join("meta")).unwrap();
+    std::fs::copy(id.join("meta/info.json"), hollow.join("meta/info.json")).unwrap();
+    let real = storm::data::episodes::EpisodeStore::open(&id).unwrap();
+    let mut meta = real.entries[0].meta.clone();
+    meta.length = 0;
+    let file = hollow.join(format!("data/{}/episode_000000.safetensors", meta.task));
+    std::fs::create_dir_all(file.parent().unwrap()).unwrap();
+    let images =
+        safetensors::tensor::TensorView::new(safetensors::Dtype::U8, vec![0, 112, 112, 3], &[])
+            .unwrap();
+    let header = std::collections::HashMap::from([(
+        "storm".to_string(),
+        serde_json::to_string(&meta).unwrap(),
+    )]);
+    safetensors::tensor::serialize_to_file(
+        [("observation.images.corner4", images)],
+        Some(header),
+        &file,
+    )
+    .unwrap();
+    let err = pretrain_on(&hollow);
+    assert!(
+        err.contains("episode has no frames") && err.contains("episode_000000.safetensors"),
+        "{err}"
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}

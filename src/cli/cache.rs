@@ -15,20 +15,23 @@ pub struct Args {
     /// The stage-1 config whose models, sizes and data options key the cache.
     #[arg(long)]
     pub config: PathBuf,
-    /// Dataset folder.
-    #[arg(long)]
-    pub data: PathBuf,
+    /// Dataset folder (several `storm collect` folders with `data.format = "episodes"`).
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub data: Vec<PathBuf>,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
     #[command(flatten)]
     pub compute: super::ComputeArgs,
+    /// The venv whose spaCy parses the instructions (`data.format = "episodes"`).
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
-pub fn run(args: Args, device: &Device) -> Result<()> {
+pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Result<()> {
     let cfg: PretrainConfig = crate::util::config::load_toml(&args.config)?;
     cfg.validate().map_err(|e| anyhow!("{e}"))?;
-    let (frozen, before, train, val) = open_and_cache(&cfg, &args.data, device, args.quiet)?;
+    let (frozen, before, train, val) = open_and_cache(&cfg, &args.data, device, venv, args.quiet)?;
     println!(
         "cache {}: {} images ({} computed now, {} train + {} held out), {} nouns",
         frozen.feature_cache.dir().display(),

@@ -197,8 +197,14 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             data::run(a, venv.as_deref())
         }
         Command::Synth(a) => synth::run(a),
-        Command::Pretrain(a) => pretrain::run(a, &device),
-        Command::Cache(a) => cache::run(a, &device),
+        Command::Pretrain(a) => {
+            let venv = a.python.python_venv.clone();
+            pretrain::run(a, &device, venv.as_deref())
+        }
+        Command::Cache(a) => {
+            let venv = a.python.python_venv.clone();
+            cache::run(a, &device, venv.as_deref())
+        }
         Command::Discover(a) => {
             let venv = a.python.python_venv.clone();
             discover::run(a, &device, venv.as_deref())
@@ -286,8 +292,8 @@ impl Command {
             Command::Features(a) => compute(&mut a.compute),
             Command::EmbedText(a) => compute(&mut a.compute),
             Command::Bench(a) => compute(&mut a.compute),
-            Command::Pretrain(a) => compute(&mut a.compute),
-            Command::Cache(a) => compute(&mut a.compute),
+            Command::Pretrain(a) => both(&mut a.compute, &mut a.python),
+            Command::Cache(a) => both(&mut a.compute, &mut a.python),
             Command::Discover(a) => both(&mut a.compute, &mut a.python),
             Command::Import(a) => python(&mut a.python),
             Command::EvalMasks(a) => (None, Some(&mut a.threads.threads), None),

@@ -1,4 +1,5 @@
-//! `storm pretrain`: stage 1 on a COCO or VG-COCO folder (paper §III-A), resumable.
+//! `storm pretrain`: stage 1 on a COCO or VG-COCO folder, or on robot frames from `storm collect`
+//! folders (paper §III-A), resumable.
 
 use std::path::PathBuf;
 
@@ -14,9 +15,10 @@ pub struct Args {
     /// Run config (TOML); not needed with --resume, which reloads RUN/config.toml.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Dataset folder (COCO layout unless the config says `data.format = "vgcoco"`).
-    #[arg(long)]
-    pub data: PathBuf,
+    /// Dataset folder (COCO layout unless the config says `data.format = "vgcoco"`); with
+    /// `data.format = "episodes"`, one or more `storm collect` folders (repeat, or comma-separate).
+    #[arg(long, required = true, value_delimiter = ',')]
+    pub data: Vec<PathBuf>,
     /// Run folder: config, metrics.jsonl, checkpoints, and the exported module.
     #[arg(long)]
     pub out: PathBuf,
@@ -38,6 +40,9 @@ pub struct Args {
     pub rerun: Option<PathBuf>,
     #[command(flatten)]
     pub compute: super::ComputeArgs,
+    /// The venv whose spaCy parses the instructions (`data.format = "episodes"`).
+    #[command(flatten)]
+    pub python: super::PythonArgs,
 }
 
 pub fn open_dataset(
@@ -48,11 +53,14 @@ pub fn open_dataset(
     let f = match format {
         DatasetFormat::Coco => Format::Coco,
         DatasetFormat::Vgcoco => Format::VgCoco,
+        DatasetFormat::Episodes => {
+            bail!("episodes are read by pretrain::load_episodes, not as an image dataset")
+        }
     };
     Ok(Dataset::open(f, root, ann)?)
 }
 
-pub fn run(args: Args, device: &Device) -> Result<()> {
+pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Result<()> {
     let run_dir = RunDir::new(&args.out);
     let mut cfg: PretrainConfig = if args.resume {
         if !run_dir.config_path().is_file() {
@@ -85,13 +93,13 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             "pretrain: {} steps of batch {} on {} ({}), run in {}{}",
             cfg.optim.steps,
             cfg.optim.batch_size,
-            args.data.display(),
+            data_list(&args.data),
             format!("{:?}", cfg.data.format).to_lowercase(),
             args.out.display(),
             if args.resume { ", resuming" } else { "" }
         );
     }
-    let (frozen, _, train, val) = open_and_cache(&cfg, &args.data, device, args.quiet)?;
+    let (frozen, _, train, val) = open_and_cache(&cfg, &args.data, device, venv, args.quiet)?;
     let train: Vec<&Scene> = train.iter().collect();
     let val: Vec<&Scene> = val.iter().collect();
     frozen
@@ -141,25 +149,53 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     Ok(())
 }
 
-/// Open the dataset in `data` and the frozen models with their caches, read every record once and
-/// cache what is missing (shared by `storm pretrain` and `storm cache`). Also returns how many
-/// images were cached before.
+/// Open the dataset in `data` (one folder, or several `storm collect` folders) and the frozen
+/// models with their caches, read every record once and cache what is missing (shared by `storm
+/// pretrain` and `storm cache`). Also returns how many images were cached before.
 pub fn open_and_cache(
     cfg: &PretrainConfig,
-    data: &std::path::Path,
+    data: &[PathBuf],
     device: &Device,
+    venv: Option<&std::path::Path>,
     quiet: bool,
 ) -> Result<(Frozen, usize, Vec<Scene>, Vec<Scene>)> {
+    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
+    if cfg.data.format == DatasetFormat::Episodes {
+        if cfg.data.ann.is_some() {
+            bail!("data.ann: episodes carry their own metadata; drop it");
+        }
+        crate::envs::python::start(venv)?;
+        let mut frozen =
+            Frozen::open(cfg, &cache_root, device).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let before = frozen.feature_cache.len();
+        let (train, val) = pretrain::load_episodes(&mut frozen, cfg, data, device, quiet)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        return Ok((frozen, before, train, val));
+    }
+    let [data] = data else {
+        bail!(
+            "--data: {} folders given; data.format = \"{}\" reads one (several are for \"episodes\")",
+            data.len(),
+            format!("{:?}", cfg.data.format).to_lowercase()
+        );
+    };
     let ann = cfg.data.ann.as_ref().map(|a| data.join(a));
     let ds = open_dataset(cfg.data.format, data, ann.as_deref())
         .with_context(|| format!("opening the dataset in {}", data.display()))?;
-    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
     let mut frozen = Frozen::open(cfg, &cache_root, device).map_err(|e| anyhow::anyhow!("{e}"))?;
     let before = frozen.feature_cache.len();
     let (train, val) =
         pretrain::load_cached(&mut frozen, cfg, ds.len(), |i| ds.record(i), device, quiet)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
     Ok((frozen, before, train, val))
+}
+
+/// The `--data` folders as one line.
+pub fn data_list(data: &[PathBuf]) -> String {
+    data.iter()
+        .map(|d| d.display().to_string())
+        .collect::<Vec<_>>()
+        .join(", ")
 }
 
 /// `$STORM_CACHE`, else `$XDG_CACHE_HOME/storm`, else `~/.cache/storm`.

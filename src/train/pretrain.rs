@@ -48,6 +48,10 @@ pub enum DatasetFormat {
     #[default]
     Coco,
     Vgcoco,
+    /// `storm collect` folders (one or more: tasks and shifts mixed): every
+    /// `data.frame_stride`-th frame of each episode, its nouns the instruction's (spaCy) + "robot
+    /// arm", as stage 2 conditions the slots on the same frames.
+    Episodes,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -64,7 +68,16 @@ pub struct DataConfig {
     /// Use at most this many training images.
     #[serde(default)]
     pub max_images: Option<usize>,
+    /// Episodes: every N-th frame of each episode (frames 0, N, 2N, …; default 10).
+    #[serde(default)]
+    pub frame_stride: Option<usize>,
+    /// Episodes: the camera (default: each dataset's first).
+    #[serde(default)]
+    pub camera: Option<String>,
 }
+
+/// Frames 0, N, 2N, … of an episode when `data.frame_stride` is not set.
+pub const DEFAULT_FRAME_STRIDE: usize = 10;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -82,6 +95,16 @@ impl PretrainConfig {
     pub fn validate(&self) -> Result<()> {
         self.slots.validate().map_err(err)?;
         self.optim.validate("optim")?;
+        if self.data.frame_stride == Some(0) {
+            return Err(err("data.frame_stride must be positive"));
+        }
+        if self.data.format != DatasetFormat::Episodes
+            && (self.data.frame_stride.is_some() || self.data.camera.is_some())
+        {
+            return Err(err(
+                "data.frame_stride and data.camera apply to data.format = \"episodes\" only",
+            ));
+        }
         if self.run.checkpoint_every == 0 {
             return Err(err("run.checkpoint_every must be positive"));
         }
@@ -232,11 +255,11 @@ pub fn prepare_frozen(
 /// features cached as they go, and only the held-out ones (`val_images`, the last in the dataset's
 /// order) keep their pixels and masks; training records keep their id and nouns, which is all a
 /// training step reads once the features are cached.
-pub fn load_cached(
+pub fn load_cached<E: Into<Error>>(
     frozen: &mut Frozen,
     cfg: &PretrainConfig,
     len: usize,
-    mut record: impl FnMut(usize) -> std::result::Result<Scene, crate::data::DataError>,
+    mut record: impl FnMut(usize) -> std::result::Result<Scene, E>,
     device: &Device,
     quiet: bool,
 ) -> Result<(Vec<Scene>, Vec<Scene>)> {
@@ -254,8 +277,8 @@ pub fn load_cached(
     for chunk in wanted.chunks(cfg.models.feature_batch.max(1) * 8) {
         let recs = chunk
             .iter()
-            .map(|&i| record(i))
-            .collect::<std::result::Result<Vec<_>, _>>()?;
+            .map(|&i| record(i).map_err(Into::into))
+            .collect::<Result<Vec<_>>>()?;
         let refs: Vec<&Scene> = recs.iter().collect();
         frozen.fill(&refs, cfg.models.feature_batch, device, |_| {})?;
         bar.inc(recs.len() as u64);
@@ -275,6 +298,137 @@ pub fn load_cached(
     }
     bar.finish_and_clear();
     Ok((train, val))
+}
+
+/// Stage-1 scenes from `storm collect` folders: every `data.frame_stride`-th frame of each
+/// episode of each folder in `roots` (in that order; tasks and shifts mix freely), its nouns those
+/// of its instruction (spaCy) + "robot arm", the conditioning stage 2 gives the same frames
+/// (both go through [`select_nouns`] and [`SlotInit::from_nouns`]). Features are cached as the
+/// frames are read, as [`load_cached`] does; the last `data.val_images` frames are held out. Their
+/// losses are validated during the run; object discovery on episodes, which binds each noun to its
+/// instance mask, is `storm discover --dataset episodes`. Needs the embedded Python (spaCy) started.
+pub fn load_episodes(
+    frozen: &mut Frozen,
+    cfg: &PretrainConfig,
+    roots: &[PathBuf],
+    device: &Device,
+    quiet: bool,
+) -> Result<(Vec<Scene>, Vec<Scene>)> {
+    use crate::data::episodes::EpisodeStore;
+    let file = |path: &Path, message: String| Error::File {
+        path: path.to_path_buf(),
+        message,
+    };
+    let stride = cfg.data.frame_stride.unwrap_or(DEFAULT_FRAME_STRIDE);
+    let mut stores = Vec::with_capacity(roots.len());
+    // (folder, episode, frame) of every scene, in reading order.
+    let mut frames: Vec<(usize, usize, usize)> = Vec::new();
+    for (si, root) in roots.iter().enumerate() {
+        if !root.join("meta/info.json").is_file() {
+            return Err(file(
+                root,
+                "not a `storm collect` folder (no meta/info.json)".into(),
+            ));
+        }
+        let store = EpisodeStore::open(root)?;
+        if store.is_empty() {
+            return Err(file(
+                root,
+                "no episodes (collect some with `storm collect`)".into(),
+            ));
+        }
+        let camera = match &cfg.data.camera {
+            Some(c) => c.clone(),
+            None => store
+                .info
+                .cameras
+                .first()
+                .cloned()
+                .ok_or_else(|| file(root, "the dataset records no camera".into()))?,
+        };
+        if !store.info.cameras.contains(&camera) {
+            return Err(file(
+                root,
+                format!(
+                    "no camera `{camera}` (data.camera); this dataset has {}",
+                    store.info.cameras.join(", ")
+                ),
+            ));
+        }
+        for (ei, e) in store.entries.iter().enumerate() {
+            if e.meta.length == 0 {
+                return Err(file(&root.join(&e.file), "episode has no frames".into()));
+            }
+            frames.extend((0..e.meta.length).step_by(stride).map(|f| (si, ei, f)));
+        }
+        let canonical = root.canonicalize().unwrap_or_else(|_| root.clone());
+        stores.push((store, camera, canonical));
+    }
+    let mut nouns: HashMap<String, Vec<String>> = HashMap::new();
+    for (store, ..) in &stores {
+        for e in &store.entries {
+            if !nouns.contains_key(&e.meta.instruction) {
+                let n = crate::envs::nouns::nouns(&e.meta.instruction)
+                    .map_err(|e| Error::Other(Box::new(e)))?;
+                nouns.insert(e.meta.instruction.clone(), n);
+            }
+        }
+    }
+    // The episode last decoded ((folder, episode), its frames, (T, H, W)): frames are read in
+    // order, so each file is decoded once.
+    type Decoded = ((usize, usize), Vec<u8>, (usize, usize, usize));
+    let mut loaded: Option<Decoded> = None;
+    load_cached(
+        frozen,
+        cfg,
+        frames.len(),
+        |i| -> Result<Scene> {
+            let (si, ei, f) = frames[i];
+            let (store, camera, canonical) = &stores[si];
+            let path = store.path(ei).expect("episode index from the store");
+            if loaded.as_ref().map(|l| l.0) != Some((si, ei)) {
+                let ep = store.load(ei)?;
+                let imgs = ep.images(camera)?;
+                let (t, h, w, _) = imgs.dims4()?;
+                if t == 0 {
+                    return Err(file(&path, "episode has no frames".into()));
+                }
+                loaded = Some(((si, ei), imgs.flatten_all()?.to_vec1()?, (t, h, w)));
+            }
+            let (_, data, (t, h, w)) = loaded.as_ref().expect("just loaded");
+            let meta = &store.entries[ei].meta;
+            if f >= *t {
+                return Err(file(
+                    &path,
+                    format!(
+                        "{t} frames of camera `{camera}`, the header says {}",
+                        meta.length
+                    ),
+                ));
+            }
+            let n = h * w * 3;
+            Ok(Scene {
+                id: format!(
+                    "{}/{}/{}/{}/t{f}",
+                    canonical.display(),
+                    meta.task,
+                    meta.slot,
+                    meta.seed
+                ),
+                image: RgbImage {
+                    width: *w,
+                    height: *h,
+                    data: data[f * n..(f + 1) * n].to_vec(),
+                },
+                masks: Vec::new(),
+                class_ids: Vec::new(),
+                names: nouns[&meta.instruction].clone(),
+                ignore: crate::data::Mask::zeros(*h, *w),
+            })
+        },
+        device,
+        quiet,
+    )
 }
 
 /// A batch of cached inputs.
@@ -430,7 +584,9 @@ pub fn validate_discovery(
     cfg: &PretrainConfig,
     device: &Device,
 ) -> Result<Discovery> {
-    if val.is_empty() {
+    // Scenes without instance masks (robot frames, whose entities `storm discover --dataset
+    // episodes` binds to the nouns) have nothing to score here.
+    if val.is_empty() || val.iter().all(|s| s.masks.is_empty()) {
         return Ok(None);
     }
     let mut first = None;
