@@ -485,6 +485,37 @@ fn instance_masks_are_recorded_and_scored_by_discover() {
         assert!((0.0..=1.0).contains(&v), "{key} = {v}");
     }
 
+    // The k-means baseline on the same frames and features: scored, never bound.
+    let km = out.join("kmeans.json");
+    let (good, stdout, err) = common::storm(&[
+        "discover",
+        "--checkpoint",
+        &s(&run),
+        "--dataset",
+        "episodes",
+        "--root",
+        &s(&out),
+        "--out",
+        &s(&km),
+        "--frame-stride",
+        "20",
+        "--overlays",
+        "0",
+        "--method",
+        "kmeans",
+    ]);
+    assert!(good, "{err}");
+    assert!(stdout.contains("k-means, K = "), "{stdout}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&km).unwrap()).unwrap();
+    assert_eq!(j["counts"]["images"], frames);
+    assert!(j["binding_hits"].is_null() && j["robot_arm_binding_hits"].is_null());
+    assert_eq!(j["discovery"]["method"]["kmeans"]["init"], "k-means++");
+    for key in ["fg_ari", "mbo_instance"] {
+        let v = j[key].as_f64().unwrap_or_else(|| panic!("{key}: {j}"));
+        assert!((0.0..=1.0).contains(&v), "{key} = {v}");
+    }
+
     // `rollout --out --masks` records them too.
     let ro = out.join("rollout");
     let (good, _, err) = common::storm(&[

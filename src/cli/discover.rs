@@ -3,6 +3,7 @@
 //! conditioned), with a Markdown table and PNG overlays; or on the policy's own frames
 //! (`--dataset episodes`, collected with `storm collect --masks`), conditioned on the
 //! instruction's nouns + "robot arm" as the policy is, with the robot arm's binding on its own.
+//! `--method kmeans` scores the k-means baseline on the same features instead of the slots.
 
 use std::path::{Path, PathBuf};
 
@@ -15,6 +16,7 @@ use crate::eval::discovery::{
     bind_nouns, input_preprocess, overlay, predict_masks, save_overlay, score_batch, score_masks,
     slot_legend, DiscoveryConfig, MaskSource, Protocol, SlotLegend,
 };
+use crate::eval::kmeans::{kmeans_masks, MAX_ITERS};
 use crate::eval::{MetricAccumulator, MetricConfig, MetricsReport};
 use crate::pipeline::{load_module, BackboneOverrides, FrozenModels};
 use crate::slots::StormModule;
@@ -26,6 +28,24 @@ pub enum DatasetArg {
     Vgcoco,
     /// A `storm collect --masks` dataset: its frames and their simulator instance masks.
     Episodes,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    /// The module's slots.
+    Slots,
+    /// Per-image k-means of the module's frozen DINOv2 tokens, K = its slot count, seeded
+    /// (`--seed`); no conditioning, so no binding hits.
+    Kmeans,
+}
+
+impl MethodArg {
+    fn name(self, checkpoint: &Path, k: usize) -> String {
+        match self {
+            Self::Slots => format!("STORM ({})", checkpoint.display()),
+            Self::Kmeans => format!("k-means, K = {k} ({} features)", checkpoint.display()),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -66,6 +86,9 @@ pub struct Args {
     /// image size), i.e. `--masks slot-attention --protocol full`.
     #[arg(long, value_enum, conflicts_with_all = ["masks", "protocol"])]
     pub preset: Option<PresetArg>,
+    /// What makes the masks: the module's slots, or k-means of its backbone's features.
+    #[arg(long, value_enum, default_value = "slots")]
+    pub method: MethodArg,
     /// Which masks are scored (default: decoder, what DINOSAUR and CTRL-O report).
     #[arg(long, value_enum)]
     pub masks: Option<MasksArg>,
@@ -181,6 +204,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
     let ds = Dataset::open(format, &args.root, args.ann.as_deref())?;
     let n = args.limit.map_or(ds.len(), |l| l.min(ds.len()));
     let cfg = discovery_config(&args);
+    let k = module.cfg.num_slots;
     let pre = input_preprocess(&models, cfg.protocol, info.models.image_size);
     let mut acc = MetricAccumulator::new(cfg.metric);
     let stem = args.out.with_extension("");
@@ -198,16 +222,26 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
         let feats = models
             .dinov2_features_with(&pre, &images, device)
             .map_err(|e| anyhow!("{e}"))?;
-        let (masks, shape) = score_batch(
-            &module, &models, &feats, &refs, start, &cfg, &mut acc, device,
-        )
-        .map_err(|e| anyhow!("{e}"))?;
+        let (masks, shape) = match args.method {
+            MethodArg::Slots => score_batch(
+                &module, &models, &feats, &refs, start, &cfg, &mut acc, device,
+            )
+            .map_err(|e| anyhow!("{e}"))?,
+            MethodArg::Kmeans => {
+                let (m, shape) = kmeans_masks(&feats, models.grid, k, cfg.seed, start)?;
+                score_masks(&m, &shape, &refs, None, &cfg, &mut acc).map_err(|e| anyhow!("{e}"))?;
+                (m, shape)
+            }
+        };
         let per = shape[1] * shape[2] * shape[3];
         for (i, rec) in recs.iter().enumerate() {
             let idx = start + i;
             ids.push(rec.id.clone());
             if idx < args.overlays {
-                let legend = slot_legend(rec, shape[1], &cfg, idx);
+                let legend = match args.method {
+                    MethodArg::Slots => slot_legend(rec, shape[1], &cfg, idx),
+                    MethodArg::Kmeans => unconditioned_legend(k),
+                };
                 let img = overlay(
                     &rec.image,
                     &rec.masks,
@@ -232,8 +266,9 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
     let mut json = serde_json::to_value(&report)?;
     json["discovery"] = serde_json::to_value(&cfg)?;
     json["discovery"]["description"] = cfg.describe().into();
+    json["discovery"]["method"] = method_json(args.method);
     crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let name = format!("STORM ({})", args.checkpoint.display());
+    let name = args.method.name(&args.checkpoint, k);
     let md = format!("{}\n{}\n", report.markdown(&name), cfg.describe());
     crate::util::fs::atomic_write(&stem.with_extension("md"), md.as_bytes())?;
     print!("{md}");
@@ -244,6 +279,24 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
         overlay_dir.display()
     );
     Ok(())
+}
+
+/// The method's entry in the metrics JSON.
+fn method_json(m: MethodArg) -> serde_json::Value {
+    match m {
+        MethodArg::Slots => serde_json::json!("slots"),
+        MethodArg::Kmeans => {
+            serde_json::json!({"kmeans": {"init": "k-means++", "max_iters": MAX_ITERS}})
+        }
+    }
+}
+
+/// An overlay legend with every mask unconditioned (k-means clusters).
+fn unconditioned_legend(k: usize) -> SlotLegend {
+    SlotLegend {
+        nouns: vec![None; k],
+        bound: vec![None; k],
+    }
 }
 
 /// `--dataset episodes`: every `--frame-stride`-th frame of each episode, its slots conditioned on
@@ -278,7 +331,9 @@ fn run_episodes(
         );
     }
     crate::envs::python::start(venv)?;
-    let cfg = discovery_config(args);
+    let mut cfg = discovery_config(args);
+    // k-means has no conditioning: nothing binds.
+    cfg.condition &= args.method == MethodArg::Slots;
     let k = module.cfg.num_slots;
     let pre = input_preprocess(models, cfg.protocol, image_size);
     let mut acc = MetricAccumulator::new(cfg.metric);
@@ -287,6 +342,7 @@ fn run_episodes(
     let overlay_dir = PathBuf::from(format!("{}-overlays", stem.display()));
     let limit = args.limit.unwrap_or(usize::MAX);
     let mut scored = 0usize;
+    let mut ids = Vec::new();
     let mut conditioning = serde_json::Map::new();
     for i in 0..store.len() {
         if scored >= limit {
@@ -319,11 +375,16 @@ fn run_episodes(
             let feats = models
                 .dinov2_features_with(&pre, &images, device)
                 .map_err(|e| anyhow!("{e}"))?;
-            let init = models
-                .noun_init(&vec![words.clone(); chunk.len()], k, device)
-                .map_err(|e| anyhow!("{e}"))?;
-            let (masks, shape) =
-                predict_masks(module, models, &feats, &init, &cfg).map_err(|e| anyhow!("{e}"))?;
+            let (masks, shape) = match args.method {
+                MethodArg::Slots => {
+                    let init = models
+                        .noun_init(&vec![words.clone(); chunk.len()], k, device)
+                        .map_err(|e| anyhow!("{e}"))?;
+                    predict_masks(module, models, &feats, &init, &cfg)
+                        .map_err(|e| anyhow!("{e}"))?
+                }
+                MethodArg::Kmeans => kmeans_masks(&feats, models.grid, k, cfg.seed, scored)?,
+            };
             let selected: Vec<Vec<i64>> = chunk
                 .iter()
                 .map(|r| {
@@ -378,13 +439,16 @@ fn run_episodes(
                     save_overlay(&overlay_dir, idx, &rec.id, &img).map_err(|e| anyhow!("{e}"))?;
                 }
             }
+            ids.extend(chunk.iter().map(|r| r.id.clone()));
             scored += chunk.len();
         }
     }
     if scored == 0 {
         bail!("{}: no frames to score", args.root.display());
     }
-    let report = MetricsReport::new(&acc);
+    let mut report = MetricsReport::new(&acc);
+    // Frame ids (`task/ep<slot>/t<frame>`), so that spreads can be taken per episode.
+    report.per_image.image_id = Some(ids);
     let robot = MetricsReport::new(&acc_robot);
     let mut json = serde_json::to_value(&report)?;
     json["robot_arm_binding_hits"] = serde_json::json!(robot.binding_hits);
@@ -396,8 +460,12 @@ fn run_episodes(
         "frames": scored,
         "nouns": conditioning,
     });
+    json["discovery"] = serde_json::json!({
+        "description": cfg.describe(),
+        "method": method_json(args.method),
+    });
     crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let name = format!("STORM ({})", args.checkpoint.display());
+    let name = args.method.name(&args.checkpoint, k);
     let mut md = report.markdown(&name);
     if let Some(h) = robot.binding_hits {
         md.push_str(&format!(

@@ -25,6 +25,7 @@
 //!   [`MetricAccumulator`] that scores batches and keeps f64 totals and per-image values.
 //! - [`io`]: memory-mapped safetensors reading, a range of images at a time.
 //! - [`report`]: the JSON and the Markdown table in the layout of the paper's Table I.
+//! - [`kmeans`]: the k-means baseline (per-image clusters of the frozen features as masks).
 //!
 //! A model's discovery run (`storm discover`) is a thin layer over this: reshape the decoder
 //! masks `(B, K, N)` to `(B, K, h, w)`, wrap them in [`SoftMasks`], and feed a
@@ -32,6 +33,7 @@
 
 pub mod discovery;
 pub mod io;
+pub mod kmeans;
 pub mod masks;
 pub mod metrics;
 pub mod plan;
