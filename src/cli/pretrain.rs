@@ -168,7 +168,13 @@ pub fn open_and_cache(
         let mut frozen =
             Frozen::open(cfg, &cache_root, device).map_err(|e| anyhow::anyhow!("{e}"))?;
         let before = frozen.feature_cache.len();
-        let (train, val) = pretrain::load_episodes(&mut frozen, cfg, data, device, quiet)
+        // The nouns that condition the slots: spaCy over each instruction, plus "robot arm",
+        // as for stage 2 (`storm train-policy`).
+        let nouns_of = |instruction: &str| {
+            crate::envs::nouns::nouns(instruction)
+                .map_err(|e| crate::pipeline::Error::Other(Box::new(e)))
+        };
+        let (train, val) = pretrain::load_episodes(&mut frozen, cfg, data, nouns_of, device, quiet)
             .map_err(|e| anyhow::anyhow!("{e}"))?;
         return Ok((frozen, before, train, val));
     }

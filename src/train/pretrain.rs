@@ -306,11 +306,13 @@ pub fn load_cached<E: Into<Error>>(
 /// (both go through [`select_nouns`] and [`SlotInit::from_nouns`]). Features are cached as the
 /// frames are read, as [`load_cached`] does; the last `data.val_images` frames are held out. Their
 /// losses are validated during the run; object discovery on episodes, which binds each noun to its
-/// instance mask, is `storm discover --dataset episodes`. Needs the embedded Python (spaCy) started.
+/// instance mask, is `storm discover --dataset episodes`. `nouns_of` gives an instruction's nouns
+/// (the CLI passes spaCy's, `envs::nouns`, as it does for stage 2); it is asked once per instruction.
 pub fn load_episodes(
     frozen: &mut Frozen,
     cfg: &PretrainConfig,
     roots: &[PathBuf],
+    mut nouns_of: impl FnMut(&str) -> Result<Vec<String>>,
     device: &Device,
     quiet: bool,
 ) -> Result<(Vec<Scene>, Vec<Scene>)> {
@@ -368,8 +370,7 @@ pub fn load_episodes(
     for (store, ..) in &stores {
         for e in &store.entries {
             if !nouns.contains_key(&e.meta.instruction) {
-                let n = crate::envs::nouns::nouns(&e.meta.instruction)
-                    .map_err(|e| Error::Other(Box::new(e)))?;
+                let n = nouns_of(&e.meta.instruction)?;
                 nouns.insert(e.meta.instruction.clone(), n);
             }
         }
