@@ -11,6 +11,7 @@ use candle_nn::{VarBuilder, VarMap};
 use crate::backbones::clip::{ClipConfig, ClipDense, ClipVision, DenseMode};
 use crate::backbones::dinov2::{Dinov2, Dinov2Config, PosInterp};
 use crate::backbones::Backbone;
+use crate::nn::precision::current;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -60,6 +61,8 @@ pub struct Args {
     pub visual: String,
     #[command(flatten)]
     pub compute: super::ComputeArgs,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
 }
 
 /// Build a model with random N(0, 0.02) weights: a first pass over a `VarMap` discovers the
@@ -154,6 +157,7 @@ fn pretrain_step(args: Args, device: &Device) -> Result<()> {
     println!(
         "{}",
         serde_json::json!({"impl": "storm (candle 0.11)", "threads": candle_core::utils::get_num_threads(),
+            "precision": current().as_str(),
             "batch": batch, "patches": args.patches, "feat": args.feat, "dec_hidden": args.dec_hidden,
             "ms_per_step": per * 1e3, "steps_per_s": 1.0 / per, "params": params})
     );
@@ -168,8 +172,8 @@ fn backbone(args: Args, device: &Device) -> Result<()> {
         .collect::<Result<_, _>>()
         .map_err(|e| anyhow::anyhow!("bad --batch `{}`: {e}", args.batch))?;
     let threads = candle_core::utils::get_num_threads();
-    println!("| model | input | batch | images/s | ms/batch |");
-    println!("|---|---|---|---|---|");
+    println!("| model | precision | input | batch | images/s | ms/batch |");
+    println!("|---|---|---|---|---|---|");
     for name in args.models.split(',').map(str::trim) {
         let model: Box<dyn Backbone> = match name {
             n if n.starts_with("dinov2-") => {
@@ -201,14 +205,16 @@ fn backbone(args: Args, device: &Device) -> Result<()> {
             let per = t0.elapsed().as_secs_f64() / args.iters as f64;
             let ips = b as f64 / per;
             println!(
-                "| {name} | {s}x{s} | {b} | {ips:.2} | {ms:.0} |",
+                "| {name} | {p} | {s}x{s} | {b} | {ips:.2} | {ms:.1} |",
+                p = current(),
                 s = args.size,
                 ms = per * 1e3
             );
             eprintln!(
                 "{}",
                 serde_json::json!({"bench": "backbone", "model": name, "size": args.size, "batch": b,
-                    "images_per_s": ips, "ms_per_batch": per * 1e3, "threads": threads})
+                    "images_per_s": ips, "ms_per_batch": per * 1e3, "threads": threads,
+                    "precision": current().as_str()})
             );
         }
     }
@@ -231,6 +237,9 @@ fn policy_step(args: Args, device: &Device) -> Result<()> {
         let vk: VisualKind = v.parse().map_err(|e: String| anyhow::anyhow!(e))?;
         let mut cfg = base.clone();
         cfg.policy.visual = vk;
+        // The step runs at the flag's precision, not the config's run.precision (the frame
+        // cache below is always filled in f32).
+        cfg.run.precision = current();
         cfg.module = if vk.needs_pretrained() {
             args.module.clone()
         } else {
@@ -270,6 +279,7 @@ fn policy_step(args: Args, device: &Device) -> Result<()> {
         eprintln!(
             "{}",
             serde_json::json!({"bench": "policy-step", "visual": v, "batch": b, "ms_per_step": per * 1e3,
+                "precision": current().as_str(),
                 "threads": candle_core::utils::get_num_threads()})
         );
     }
@@ -286,8 +296,8 @@ fn closed_loop(args: Args, device: &Device) -> Result<()> {
     use crate::policy::net::{PolicyConfig, PolicyInput, PolicyNet, Widths};
     use crate::slots::{SlotInit, SlotsConfig, StormModule};
     use crate::util::rng::Rng;
-    println!("| backbone | backbone ms | slots ms | policy ms | total ms |");
-    println!("|---|---|---|---|---|");
+    println!("| backbone | precision | backbone ms | slots ms | policy ms | total ms |");
+    println!("|---|---|---|---|---|---|");
     let pcfg: crate::train::policy::PolicyTrainConfig =
         crate::util::config::load_toml(&args.config)?;
     let pcfg: PolicyConfig = pcfg.policy;
@@ -363,11 +373,16 @@ fn closed_loop(args: Args, device: &Device) -> Result<()> {
         }
         let n = args.iters as f64;
         let (a, b, c) = (sum.0 / n * 1e3, sum.1 / n * 1e3, sum.2 / n * 1e3);
-        println!("| {name} | {a:.1} | {b:.1} | {c:.1} | {:.1} |", a + b + c);
+        println!(
+            "| {name} | {} | {a:.1} | {b:.1} | {c:.1} | {:.1} |",
+            current(),
+            a + b + c
+        );
         eprintln!(
             "{}",
             serde_json::json!({"bench": "closed-loop", "model": name, "size": args.size, "backbone_ms": a,
-                "slots_ms": b, "policy_ms": c, "total_ms": a + b + c, "threads": candle_core::utils::get_num_threads()})
+                "slots_ms": b, "policy_ms": c, "total_ms": a + b + c, "threads": candle_core::utils::get_num_threads(),
+                "precision": current().as_str()})
         );
     }
     Ok(())

@@ -103,6 +103,8 @@ pub struct Args {
     pub backbones: BackboneArgs,
     #[command(flatten)]
     pub compute: super::ComputeArgs,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
     /// The venv whose spaCy parses the instructions (`--dataset episodes`).
     #[command(flatten)]
     pub python: super::PythonArgs,
@@ -231,6 +233,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
     // The metrics JSON with the discovery protocol that produced it.
     let mut json = serde_json::to_value(&report)?;
     json["discovery"] = serde_json::to_value(&cfg)?;
+    json["precision"] = serde_json::json!(crate::nn::precision::current().as_str());
     json["discovery"]["description"] = cfg.describe().into();
     crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
     let name = format!("STORM ({})", args.checkpoint.display());
@@ -388,6 +391,7 @@ fn run_episodes(
     let robot = MetricsReport::new(&acc_robot);
     let mut json = serde_json::to_value(&report)?;
     json["robot_arm_binding_hits"] = serde_json::json!(robot.binding_hits);
+    json["precision"] = serde_json::json!(crate::nn::precision::current().as_str());
     json["robot_arm_conditioned"] = serde_json::json!(robot.counts.conditioned_slots);
     json["episodes"] = serde_json::json!({
         "root": args.root.display().to_string(),

@@ -95,6 +95,8 @@ pub struct Args {
     #[command(flatten)]
     pub compute: super::ComputeArgs,
     #[command(flatten)]
+    pub precision: super::PrecisionArgs,
+    #[command(flatten)]
     pub python: super::PythonArgs,
 }
 
@@ -223,6 +225,7 @@ fn manifest(args: &Args, venv: Option<&Path>) -> Result<Manifest> {
     };
     Ok(Manifest {
         format: FORMAT,
+        precision: crate::nn::precision::current(),
         policy_fingerprint,
         name: args.name.clone().unwrap_or_else(|| match &learned {
             Some(i) => i.policy.visual.to_string(),
@@ -294,6 +297,8 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
             let mut c = Command::new(&exe);
             c.arg("--python-venv")
                 .arg(&venv)
+                .arg("--precision")
+                .arg(crate::nn::precision::current().as_str())
                 .arg("eval")
                 .arg("--worker-of")
                 .arg(&dir)

@@ -55,6 +55,8 @@ pub struct Args {
     pub batch: usize,
     #[command(flatten)]
     pub compute: super::ComputeArgs,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]

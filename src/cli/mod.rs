@@ -37,6 +37,9 @@ pub struct Cli {
     /// As the subcommand's own --python-venv (accepted here only by commands that run Python).
     #[arg(long)]
     pub python_venv: Option<std::path::PathBuf>,
+    /// As the subcommand's own --precision (accepted here only by commands that run a model).
+    #[arg(long)]
+    pub precision: Option<crate::nn::Precision>,
     /// On an error, also print what the one-line message leaves out (a Python traceback).
     #[arg(long, short, global = true)]
     pub verbose: bool,
@@ -61,6 +64,16 @@ pub struct ThreadsArgs {
     /// CPU threads for the kernels (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
+}
+
+/// Matmul precision: flattened into the commands whose models it changes.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct PrecisionArgs {
+    /// Matmul precision, f32 or bf16 (operands rounded to bfloat16, f32 accumulation, as torch's
+    /// autocast; needs a `--features mkl` build and an AMX or AVX-512-BF16 CPU, else it runs f32
+    /// and says why) [default: f32, or the config's run.precision].
+    #[arg(long)]
+    pub precision: Option<crate::nn::Precision>,
 }
 
 /// The embedded Python's venv: flattened into the commands that start it.
@@ -162,23 +175,35 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         device,
         threads,
         python_venv,
+        precision,
         mut command,
         ..
     } = cli;
     let name = command.name();
     {
-        let (d, t, p) = command.flags();
+        let (d, t, p, x) = command.flags();
         merge("--device", device, d, name)?;
         merge("--threads", threads, t, name)?;
         merge("--python-venv", python_venv, p, name)?;
+        merge("--precision", precision, x, name)?;
     }
-    let (d, t, _) = command.flags();
+    // Training commands apply theirs to the config's run.precision (the frozen-feature caches
+    // they fill first stay f32); the others run every model at it.
+    let training = matches!(command, Command::Pretrain(_) | Command::TrainPolicy(_));
+    let (_, _, _, x) = command.flags();
+    if let (Some(p), false) = (x.and_then(|x| *x), training) {
+        crate::nn::precision::set_default(crate::nn::precision::resolve_warn(p));
+    }
+    let (d, t, _, _) = command.flags();
     let device = d.and_then(|d| d.clone()).unwrap_or_else(|| "cpu".into());
     let threads = t.and_then(|t| *t);
     if let Some(n) = threads {
         // candle sizes its gemm and rayon pools from this variable; set before the first op.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
+    // MKL's OpenMP pool (the `mkl` build) at the same thread count, so the two pools do not
+    // oversubscribe the cores.
+    crate::nn::matmul::configure_blas(threads);
     let device = crate::util::device::parse_device(&device)?;
     match command {
         Command::Features(a) => features::run(a, &device),
@@ -239,6 +264,7 @@ type Flags<'a> = (
     Option<&'a mut Option<String>>,
     Option<&'a mut Option<usize>>,
     Option<&'a mut Option<std::path::PathBuf>>,
+    Option<&'a mut Option<crate::nn::Precision>>,
 );
 
 impl Command {
@@ -266,44 +292,62 @@ impl Command {
         }
     }
 
-    /// The subcommand's own --device, --threads, --python-venv, where it has them.
+    /// The subcommand's own --device, --threads, --python-venv, --precision, where it has them.
     fn flags(&mut self) -> Flags<'_> {
         fn compute(c: &mut ComputeArgs) -> Flags<'_> {
-            (Some(&mut c.device), Some(&mut c.threads.threads), None)
+            (
+                Some(&mut c.device),
+                Some(&mut c.threads.threads),
+                None,
+                None,
+            )
+        }
+        fn model<'a>(c: &'a mut ComputeArgs, x: &'a mut PrecisionArgs) -> Flags<'a> {
+            (
+                Some(&mut c.device),
+                Some(&mut c.threads.threads),
+                None,
+                Some(&mut x.precision),
+            )
         }
         fn python(p: &mut PythonArgs) -> Flags<'_> {
-            (None, None, Some(&mut p.python_venv))
+            (None, None, Some(&mut p.python_venv), None)
         }
         // A learned policy runs on candle inside the simulator's loop.
-        fn both<'a>(c: &'a mut ComputeArgs, p: &'a mut PythonArgs) -> Flags<'a> {
+        fn all<'a>(
+            c: &'a mut ComputeArgs,
+            x: &'a mut PrecisionArgs,
+            p: &'a mut PythonArgs,
+        ) -> Flags<'a> {
             (
                 Some(&mut c.device),
                 Some(&mut c.threads.threads),
                 Some(&mut p.python_venv),
+                Some(&mut x.precision),
             )
         }
         match self {
-            Command::Features(a) => compute(&mut a.compute),
+            Command::Features(a) => model(&mut a.compute, &mut a.precision),
             Command::EmbedText(a) => compute(&mut a.compute),
-            Command::Bench(a) => compute(&mut a.compute),
-            Command::Pretrain(a) => compute(&mut a.compute),
+            Command::Bench(a) => model(&mut a.compute, &mut a.precision),
+            Command::Pretrain(a) => model(&mut a.compute, &mut a.precision),
             Command::Cache(a) => compute(&mut a.compute),
-            Command::Discover(a) => both(&mut a.compute, &mut a.python),
+            Command::Discover(a) => all(&mut a.compute, &mut a.precision, &mut a.python),
             Command::Import(a) => python(&mut a.python),
-            Command::EvalMasks(a) => (None, Some(&mut a.threads.threads), None),
+            Command::EvalMasks(a) => (None, Some(&mut a.threads.threads), None, None),
             Command::Data(a) => match &mut a.command {
                 data::DataCommand::Import(i) => python(&mut i.python),
-                data::DataCommand::Inspect(_) => (None, None, None),
+                data::DataCommand::Inspect(_) => (None, None, None, None),
             },
             Command::Collect(a) => python(&mut a.python),
-            Command::Rollout(a) => both(&mut a.compute, &mut a.python),
-            Command::TrainPolicy(a) => both(&mut a.compute, &mut a.python),
-            Command::Eval(a) => both(&mut a.compute, &mut a.python),
-            Command::Report(_) => (None, None, None),
+            Command::Rollout(a) => all(&mut a.compute, &mut a.precision, &mut a.python),
+            Command::TrainPolicy(a) => all(&mut a.compute, &mut a.precision, &mut a.python),
+            Command::Eval(a) => all(&mut a.compute, &mut a.precision, &mut a.python),
+            Command::Report(_) => (None, None, None, None),
             Command::Tasks(a) => python(&mut a.python),
             Command::Nouns(a) => python(&mut a.python),
             Command::Doctor(a) => python(&mut a.python),
-            Command::Synth(_) => (None, None, None),
+            Command::Synth(_) => (None, None, None, None),
         }
     }
 }
@@ -364,5 +408,20 @@ mod tests {
             );
         }
         assert!(has("eval-masks", "threads") && !has("eval-masks", "device"));
+        for p in [
+            "features",
+            "pretrain",
+            "discover",
+            "bench",
+            "rollout",
+            "train-policy",
+            "eval",
+        ] {
+            assert!(has(p, "precision"), "{p}");
+        }
+        // The feature cache is always f32; text embeddings are not on a speed path.
+        for p in ["cache", "embed-text", "synth", "report", "nouns"] {
+            assert!(!has(p, "precision"), "{p}");
+        }
     }
 }

@@ -38,6 +38,8 @@ pub struct Args {
     pub rerun: Option<PathBuf>,
     #[command(flatten)]
     pub compute: super::ComputeArgs,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
 }
 
 pub fn open_dataset(
@@ -76,6 +78,9 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     };
     if let Some(s) = args.steps {
         cfg.optim.steps = s;
+    }
+    if let Some(p) = args.precision.precision {
+        cfg.run.precision = p;
     }
     cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     // Printed before the minutes of model loading and feature caching, so a log shows at once

@@ -93,6 +93,8 @@ pub struct Args {
     pub python: super::PythonArgs,
     #[command(flatten)]
     pub compute: super::ComputeArgs,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
 }
 
 #[derive(Debug, clap::Args)]

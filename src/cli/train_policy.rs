@@ -51,6 +51,8 @@ pub struct Args {
     #[command(flatten)]
     pub compute: super::ComputeArgs,
     #[command(flatten)]
+    pub precision: super::PrecisionArgs,
+    #[command(flatten)]
     pub python: super::PythonArgs,
 }
 
@@ -98,6 +100,9 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
     }
     if let Some(s) = args.steps {
         cfg.optim.steps = s;
+    }
+    if let Some(p) = args.precision.precision {
+        cfg.run.precision = p;
     }
     cfg.validate()?;
     let Some(demos_dir) = cfg.demos.clone() else {

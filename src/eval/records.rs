@@ -49,6 +49,10 @@ pub struct Manifest {
     /// Attempts per episode before it is counted as lost (crashes and exceptions retry).
     pub max_attempts: u32,
     pub shard: Shard,
+    /// The matmul precision the learned policy ran at (`f32` in evaluations written before it
+    /// was recorded); part of the identity: a bf16 evaluation is another evaluation.
+    #[serde(default)]
+    pub precision: crate::nn::Precision,
     /// Videos for the first `record` episodes per (task, shift); not part of the identity.
     pub record: usize,
 }

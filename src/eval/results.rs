@@ -421,6 +421,7 @@ mod tests {
             name: name.into(),
             policy: name.into(),
             policy_fingerprint: None,
+            precision: Default::default(),
             sim: SimSettings::resolve("metaworld", None, None, Some(32), None, Some(10)).unwrap(),
             suite: "test".into(),
             tasks: vec!["a".into(), "b".into()],

@@ -2,7 +2,7 @@
 
 use candle_core::{Result, Tensor};
 
-use super::softmax_last_dim;
+use super::{matmul, softmax_last_dim};
 
 /// Attention of already-projected `q` `(B, Tq, D)`, `k`, `v` `(B, Tk, D)` with `heads` heads.
 /// `mask`, if given, is added to the logits and broadcast from `(Tq, Tk)` (e.g. a causal mask with
@@ -23,12 +23,12 @@ pub fn multi_head(
     let q = (split(q, tq)? * (1.0 / (hd as f64).sqrt()))?;
     let k = split(k, tk)?;
     let v = split(v, tk)?;
-    let mut logits = q.matmul(&k.t()?)?;
+    let mut logits = matmul(&q, &k.t()?)?;
     if let Some(m) = mask {
         logits = logits.broadcast_add(m)?;
     }
     let p = softmax_last_dim(&logits)?;
-    p.matmul(&v)?.transpose(1, 2)?.reshape((b, tq, d))
+    matmul(&p, &v)?.transpose(1, 2)?.reshape((b, tq, d))
 }
 
 /// The additive causal mask `(T, T)`: 0 on and below the diagonal, −∞ above.

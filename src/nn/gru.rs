@@ -6,6 +6,8 @@
 use candle_core::{Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
+use super::matmul;
+
 #[derive(Debug, Clone)]
 pub struct GruCell {
     weight_ih: Tensor,
@@ -30,12 +32,8 @@ impl GruCell {
 
     /// One step on `x` `(…, I)` and `h` `(…, H)`.
     pub fn forward(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
-        let gi = x
-            .broadcast_matmul(&self.weight_ih.t()?)?
-            .broadcast_add(&self.bias_ih)?;
-        let gh = h
-            .broadcast_matmul(&self.weight_hh.t()?)?
-            .broadcast_add(&self.bias_hh)?;
+        let gi = matmul(x, &self.weight_ih.t()?)?.broadcast_add(&self.bias_ih)?;
+        let gh = matmul(h, &self.weight_hh.t()?)?.broadcast_add(&self.bias_hh)?;
         let hs = self.hidden;
         let part = |t: &Tensor, i: usize| t.narrow(D::Minus1, i * hs, hs);
         let r = candle_nn::ops::sigmoid(&(part(&gi, 0)? + part(&gh, 0)?)?)?;

@@ -9,9 +9,14 @@ pub mod attention;
 pub mod gru;
 pub mod init;
 pub mod interp;
+pub mod matmul;
 pub mod mlp;
 pub mod norm;
+pub mod precision;
 pub mod transformer;
+
+pub use matmul::matmul;
+pub use precision::Precision;
 
 use candle_core::{Result, Tensor, D};
 
@@ -61,7 +66,7 @@ impl Linear {
         let in_dim = dims[dims.len() - 1];
         let lead: Vec<usize> = dims[..dims.len() - 1].to_vec();
         let n: usize = lead.iter().product();
-        let y = x.reshape((n, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = matmul(&x.reshape((n, in_dim))?, &self.weight.t()?)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,
@@ -114,7 +119,7 @@ pub fn patch_embed(pixels: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> R
         .contiguous()?
         .reshape((b, gh * gw, c * p * p))?;
     let w2 = weight.reshape((d, c * p * p))?;
-    let y = patches.broadcast_matmul(&w2.t()?)?;
+    let y = matmul(&patches, &w2.t()?)?;
     match bias {
         Some(bias) => y.broadcast_add(bias),
         None => Ok(y),

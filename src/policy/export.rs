@@ -31,6 +31,9 @@ pub struct PolicyInfo {
     /// Backbones (absolute paths or hub ids) and the content they must have.
     pub models: ModelsConfig,
     pub fingerprints: Fingerprints,
+    /// The matmul precision it was trained at (`f32` for policies written before it was recorded).
+    #[serde(default)]
+    pub precision: crate::nn::Precision,
     /// The slot module's configuration and objective, for slot-based visual models.
     pub slots: Option<SlotsConfig>,
     pub loss: Option<LossConfig>,

@@ -13,7 +13,7 @@ use candle_nn::VarBuilder;
 use crate::nn::gru::GruCell;
 use crate::nn::mlp::Mlp;
 use crate::nn::norm::LayerNorm;
-use crate::nn::Linear;
+use crate::nn::{matmul, Linear};
 
 #[derive(Debug, Clone)]
 pub struct SlotAttention {
@@ -70,13 +70,13 @@ impl SlotAttention {
         for _ in 0..self.iterations {
             let prev = slots.clone();
             let q = self.to_q.forward(&self.norm_slots.forward(&slots)?)?;
-            let logits = (q.matmul(&kt)? * self.scale)?; // (B, K, N)
-                                                         // Softmax over slots (dim 1): the differentiable composite, since candle's fused
-                                                         // softmax only covers the last dimension and has no backward pass.
+            let logits = (matmul(&q, &kt)? * self.scale)?; // (B, K, N)
+                                                           // Softmax over slots (dim 1): the differentiable composite, since candle's fused
+                                                           // softmax only covers the last dimension and has no backward pass.
             let attn = candle_nn::ops::softmax(&logits, 1)?;
             let w = (&attn + self.eps)?;
             let w = w.broadcast_div(&w.sum_keepdim(D::Minus1)?)?;
-            let updates = w.matmul(&v)?; // (B, K, D)
+            let updates = matmul(&w, &v)?; // (B, K, D)
             slots = self.gru.forward(&updates, &prev)?;
             slots = self.ff_mlp.forward(&slots)?;
             masks = Some(attn);

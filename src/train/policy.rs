@@ -165,6 +165,8 @@ pub fn load_demos(
     device: &Device,
     quiet: bool,
 ) -> Result<Demos> {
+    // The frame cache is always f32 (its key names no precision), as stage 1's is.
+    let _f32 = crate::nn::precision::Autocast::new(crate::nn::Precision::F32);
     let store = EpisodeStore::open(root)?;
     if store.is_empty() {
         return Err(err(format!(
@@ -870,6 +872,7 @@ impl Trainer {
             widths: self.net.widths,
             models: self.models_cfg.portable(),
             fingerprints: models.fingerprints()?,
+            precision: self.cfg.run.precision,
             slots: self.slots_cfg.clone(),
             loss: self.slots_cfg.as_ref().map(|_| self.loss_cfg.clone()),
             env: demos.env.clone(),
@@ -1000,6 +1003,10 @@ pub fn train(
     opts: &PolicyTrainOptions,
 ) -> Result<PolicyRunSummary> {
     let rec = Recorder::to_file(opts.rerun.as_deref(), "storm-train-policy")?;
+    // Mixed precision for the steps (the frame cache was filled in f32 before); the config and
+    // policy.json record the precision that actually ran.
+    trainer.cfg.run.precision = crate::nn::precision::resolve_warn(trainer.cfg.run.precision);
+    let _autocast = crate::nn::precision::Autocast::new(trainer.cfg.run.precision);
     let cfg = trainer.cfg.clone();
     let device = trainer.device.clone();
     let mut state = PolicyTrainState {

@@ -160,6 +160,9 @@ impl Frozen {
         device: &Device,
         mut progress: impl FnMut(usize),
     ) -> Result<usize> {
+        // Cached features are always f32, whatever precision the caller runs at: the cache key
+        // does not name a precision, and one cache serves f32 and bf16 runs alike.
+        let _f32 = crate::nn::precision::Autocast::new(crate::nn::Precision::F32);
         let by_id: HashMap<&str, &Scene> = scenes.iter().map(|s| (s.id.as_str(), *s)).collect();
         let ids: Vec<String> = scenes.iter().map(|s| s.id.clone()).collect();
         let models = &self.models;
@@ -530,6 +533,12 @@ pub fn train(
             "no training images (check the data folder and data.val_images)",
         ));
     }
+    // Mixed precision for the steps and validation (the frozen features are already cached in
+    // f32); the config written below records the precision that actually ran.
+    let mut cfg = cfg.clone();
+    cfg.run.precision = crate::nn::precision::resolve_warn(cfg.run.precision);
+    let _autocast = crate::nn::precision::Autocast::new(cfg.run.precision);
+    let cfg = &cfg;
     let map = VarMap::new();
     let module = StormModule::new(
         &cfg.slots,

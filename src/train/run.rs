@@ -56,6 +56,10 @@ pub struct RunConfig {
     /// Feature cache folder (default: `$STORM_CACHE` or `~/.cache/storm`).
     #[serde(default)]
     pub cache_dir: Option<std::path::PathBuf>,
+    /// Matmul precision of the training steps, `"f32"` (default) or `"bf16"` (autocast-style
+    /// mixed precision; see `nn::precision`). The run's config.toml records the one that ran.
+    #[serde(default)]
+    pub precision: crate::nn::Precision,
 }
 
 /// Where a loop is in its data: the epoch and the position in that epoch's permutation. The
