@@ -25,3 +25,15 @@ else
   echo "test.sh: no ./.venv-onnx (package registry unreachable?); tests/import.rs will skip" >&2
 fi
 cargo test --locked "$@"
+# The `mkl` build (./.mkl: MKL's PyPI wheels, ~300 MB, pinned in scripts/setup-mkl.sh): the bf16
+# matmul's tolerance tests (tests/bf16.rs; on a CPU without AMX / AVX-512-BF16 they run on MKL's
+# emulation) and the backbones' f32 parity on MKL's sgemm. A second compile of candle and storm
+# with the feature (about 8 more minutes on 2 cores). Where the registry is unreachable it skips
+# with a message; STORM_SKIP_MKL=1 skips it on purpose.
+if [[ -n "${STORM_SKIP_MKL:-}" ]]; then
+  echo "test.sh: STORM_SKIP_MKL set; the mkl build is not tested" >&2
+elif bash scripts/setup-mkl.sh; then
+  cargo test --locked --features mkl --test bf16 --test backbones
+else
+  echo "test.sh: no ./.mkl (package registry unreachable?); the mkl build is not tested" >&2
+fi

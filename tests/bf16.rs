@@ -100,7 +100,8 @@ fn forward_matches_the_rounded_f32_composite_and_f32() {
 }
 
 /// Transposed operands (MKL transpose flags, no copy) and views that need a gather (a narrowed
-/// inner dimension, a permuted batch) give the same result as their contiguous copies.
+/// inner dimension, a permuted batch) give the result of their contiguous copies, up to the
+/// summation order of MKL's transposed kernels (relative 1e-6).
 #[cfg(feature = "mkl")]
 #[test]
 fn strided_and_transposed_operands_equal_their_contiguous_copies() {
@@ -124,8 +125,8 @@ fn strided_and_transposed_operands_equal_their_contiguous_copies() {
         let got = matmul(x, y).unwrap();
         let want = matmul(&x.contiguous().unwrap(), &y.contiguous().unwrap()).unwrap();
         assert_eq!(got.dims(), want.dims(), "view {i}");
-        let d = (got - want).unwrap().abs().unwrap().max_all().unwrap();
-        assert_eq!(d.to_scalar::<f32>().unwrap(), 0.0, "view {i}");
+        let e = rel(&got, &want);
+        assert!(e < 1e-6, "view {i}: {e}");
     }
 }
 
