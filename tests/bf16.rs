@@ -9,7 +9,8 @@
 //! - op vs f32 on the same bf16-rounded operands: 1e-5 (f32 summation order only);
 //! - op vs f32 on the raw operands, forward and both gradients: 1e-2 (bf16 keeps 8 mantissa
 //!   bits: one rounding is ≤ 2⁻⁹ relative, ~3·10⁻³ for a product of two rounded operands);
-//! - backbone patch features (every linear and attention product in bf16): 3e-2;
+//! - backbone patch features (every linear and attention product in bf16): 1e-2 (measured
+//!   2.4e-3 for dinov2-tiny, 3.1e-3 for clip-tiny);
 //! - stage 1: l_rec averaged over windows of 50 steps within 10 % of the f32 run, and the final
 //!   window within 10 % too.
 
@@ -232,7 +233,7 @@ fn backbone_features_stay_within_tolerance_of_f32() {
         };
         let e = rel(&bf16_out, &f32_out);
         eprintln!("{name}: bf16 patch features, relative error {e:.2e}");
-        assert!(e < 3e-2 && e > 0.0, "{name}: {e}");
+        assert!(e < 1e-2 && e > 0.0, "{name}: {e}");
     }
 }
 
