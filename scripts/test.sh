@@ -27,9 +27,10 @@ fi
 cargo test --locked "$@"
 # The `mkl` build (./.mkl: MKL's PyPI wheels, ~300 MB, pinned in scripts/setup-mkl.sh): the bf16
 # matmul's tolerance tests (tests/bf16.rs; on a CPU without AMX / AVX-512-BF16 they run on MKL's
-# emulation) and the backbones' f32 parity on MKL's sgemm. A second compile of candle and storm
-# with the feature (about 8 more minutes on 2 cores). Where the registry is unreachable it skips
-# with a message; STORM_SKIP_MKL=1 skips it on purpose.
+# emulation) and the backbones' f32 parity on MKL's sgemm. It compiles candle and storm a second
+# time with the feature; in release, on the shared 2-core machine at -j 1, that took 7 min for the
+# binary plus 4 min for a test binary. Where the registry is unreachable it skips with a message;
+# STORM_SKIP_MKL=1 skips it on purpose.
 if [[ -n "${STORM_SKIP_MKL:-}" ]]; then
   echo "test.sh: STORM_SKIP_MKL set; the mkl build is not tested" >&2
 elif bash scripts/setup-mkl.sh; then
