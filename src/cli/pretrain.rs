@@ -43,6 +43,8 @@ pub struct Args {
     /// The venv whose spaCy parses the instructions (`data.format = "episodes"`).
     #[command(flatten)]
     pub python: super::PythonArgs,
+    #[command(flatten)]
+    pub precision: super::PrecisionArgs,
 }
 
 pub fn open_dataset(
@@ -84,6 +86,9 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
     };
     if let Some(s) = args.steps {
         cfg.optim.steps = s;
+    }
+    if let Some(p) = args.precision.precision {
+        cfg.run.precision = p;
     }
     cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     // Printed before the minutes of model loading and feature caching, so a log shows at once
