@@ -11,6 +11,9 @@
 //! STORM's reconstruction target is the output of the last block **without** the final LayerNorm,
 //! prefix tokens dropped (DINOSAUR's `vit_block_12` features) — what [`Backbone::forward`] returns.
 
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
@@ -100,7 +103,7 @@ impl Dinov2Config {
 }
 
 /// How the pre-training position grid is resampled to another input size.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum PosInterp {
     /// transformers ≥ 4.4x: bicubic to `(H/p, W/p)`, no offset (the registers variant adds
@@ -225,6 +228,10 @@ pub struct Dinov2 {
     patch_bias: Tensor,
     layers: Vec<Layer>,
     layernorm: LayerNorm,
+    /// Resampled position embeddings per `(H, W)` input size: a running controller sends every
+    /// frame at the same size, and resampling the grid costs as much as a block's LayerNorms.
+    /// Only filled for frozen weights (no autograd graph), whose embeddings never change.
+    pe_cache: Arc<Mutex<HashMap<(usize, usize, PosInterp), Tensor>>>,
 }
 
 impl Dinov2 {
@@ -253,6 +260,7 @@ impl Dinov2 {
             patch_bias: emb.get(d, "patch_embeddings.projection.bias")?,
             layers,
             layernorm: LayerNorm::new(d, cfg.layer_norm_eps, vb.pp("layernorm"))?,
+            pe_cache: Arc::default(),
         })
     }
 
@@ -279,8 +287,27 @@ impl Dinov2 {
         self.cfg.num_register_tokens
     }
 
-    /// The position embeddings `(1, 1 + gh·gw, D)` for a `gh × gw` patch grid.
+    /// The position embeddings `(1, 1 + gh·gw, D)` for a `gh × gw` patch grid, cached per input
+    /// size when the weights are frozen.
     fn position_embeddings_for(&self, h: usize, w: usize, grid: (usize, usize)) -> Result<Tensor> {
+        if self.position_embeddings.track_op() {
+            return self.resample_position_embeddings(h, w, grid);
+        }
+        let mut cache = self.pe_cache.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(pe) = cache.get(&(h, w, self.interp)) {
+            return Ok(pe.clone());
+        }
+        let pe = self.resample_position_embeddings(h, w, grid)?;
+        cache.insert((h, w, self.interp), pe.clone());
+        Ok(pe)
+    }
+
+    fn resample_position_embeddings(
+        &self,
+        h: usize,
+        w: usize,
+        grid: (usize, usize),
+    ) -> Result<Tensor> {
         let m = self.cfg.image_size / self.cfg.patch_size;
         let (gh, gw) = grid;
         if gh * gw == m * m && h == w {

@@ -179,6 +179,14 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         // candle sizes its gemm and rayon pools from this variable; set before the first op.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // candle's own pool runs the small elementwise ops and waits for them in a spin barrier:
+        // on a shared or small machine the main thread spins until a descheduled worker gets a
+        // core (62 % of a DINOv2 forward under load, README "Where the time goes"). gemm and our
+        // fused kernels use rayon, whose caller does the work itself when no worker is free; the
+        // rest are memory-bound and cheaper on one thread.
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
     let device = crate::util::device::parse_device(&device)?;
     match command {
         Command::Features(a) => features::run(a, &device),

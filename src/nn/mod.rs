@@ -1,11 +1,13 @@
 //! Level 1: building blocks shared by the frozen backbones and the trained STORM module.
 //!
 //! candle 0.11 records **no gradient** through `candle_nn::LayerNorm`, `ops::softmax_last_dim` and
-//! `rms_norm` (huggingface/candle#2977, #3011, #3752). The helpers here take the fast fused kernel
-//! only when the input carries no autograd graph (a frozen backbone), and the differentiable
-//! composite otherwise, so one implementation serves inference speed and training correctness.
+//! `rms_norm` (huggingface/candle#2977, #3011, #3752), and runs the differentiable composites as
+//! chains of small kernels. Softmax, LayerNorm and the GELUs here are our own fused CPU kernels
+//! with backward passes ([`fused`]), so the frozen backbones and the trained STORM module take the
+//! same fast path; other dtypes and devices take the composite.
 
 pub mod attention;
+pub mod fused;
 pub mod gru;
 pub mod init;
 pub mod interp;
@@ -15,18 +17,14 @@ pub mod transformer;
 
 use candle_core::{Result, Tensor, D};
 
-/// Softmax over the last dimension: fused when no gradient is needed, differentiable otherwise.
+/// Softmax over the last dimension (fused, differentiable).
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if x.track_op() {
-        candle_nn::ops::softmax(x, D::Minus1)
-    } else {
-        candle_nn::ops::softmax_last_dim(x)
-    }
+    fused::softmax(x, D::Minus1)
 }
 
-/// OpenAI CLIP's activation: `x · σ(1.702 x)`.
+/// OpenAI CLIP's activation: `x · σ(1.702 x)` (fused, differentiable).
 pub fn quick_gelu(x: &Tensor) -> Result<Tensor> {
-    x * candle_nn::ops::sigmoid(&(x * 1.702)?)?
+    fused::Gelu::Quick.forward(x)
 }
 
 /// A linear layer `y = x Wᵀ + b` that accepts any leading dimensions.
@@ -63,7 +61,7 @@ impl Linear {
         let n: usize = lead.iter().product();
         let y = x.reshape((n, in_dim))?.matmul(&self.weight.t()?)?;
         let y = match &self.bias {
-            Some(b) => y.broadcast_add(b)?,
+            Some(b) => fused::add_bias(&y, b)?,
             None => y,
         };
         let mut out = lead;
@@ -92,8 +90,8 @@ pub enum Activation {
 impl Activation {
     pub fn forward(self, x: &Tensor) -> Result<Tensor> {
         match self {
-            Activation::Gelu => x.gelu_erf(),
-            Activation::GeluTanh => x.gelu(),
+            Activation::Gelu => fused::Gelu::Erf.forward(x),
+            Activation::GeluTanh => fused::Gelu::Tanh.forward(x),
             Activation::QuickGelu => quick_gelu(x),
             Activation::Silu => x.silu(),
             Activation::Relu => x.relu(),

@@ -88,7 +88,9 @@ impl TransformerLayer {
         }
         let x = (x + a)?;
         let h = self.ln2.forward(&x)?;
-        let mut f = self.fc2.forward(&self.fc1.forward(&h)?.gelu_erf()?)?;
+        let mut f = self
+            .fc2
+            .forward(&super::Activation::Gelu.forward(&self.fc1.forward(&h)?)?)?;
         if let Some(d) = dropout {
             f = d.apply(&f)?;
         }

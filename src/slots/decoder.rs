@@ -61,11 +61,14 @@ impl MlpDecoder {
         }
         .forward(slots)?; // (B, K, H₁)
         let wp = first.forward(&self.pos_embed.squeeze(0)?.squeeze(0)?)?; // (N, H₁), bias here
-        let x = ws
-            .unsqueeze(2)?
-            .broadcast_add(&wp.reshape((1, 1, n, h1))?)?
-            .reshape((b * k * n, h1))?;
-        let x = if layers.len() > 1 { x.relu()? } else { x };
+        let x = if layers.len() > 1 {
+            // The sum and its ReLU fused, with the reductions of the backward in one pass.
+            crate::nn::fused::broadcast_add_relu(&ws, &wp)?
+        } else {
+            ws.unsqueeze(2)?
+                .broadcast_add(&wp.reshape((1, 1, n, h1))?)?
+        }
+        .reshape((b * k * n, h1))?;
         let out = self.mlp.forward_from(1, &x)?;
         self.compose(out, b, k, n)
     }
@@ -87,7 +90,7 @@ impl MlpDecoder {
         let logits = out
             .narrow(D::Minus1, self.feature_dim, 1)?
             .squeeze(D::Minus1)?; // (B, K, N)
-        let alpha = candle_nn::ops::softmax(&logits, 1)?;
+        let alpha = crate::nn::fused::softmax(&logits, 1)?;
         let recon = feats.broadcast_mul(&alpha.unsqueeze(D::Minus1)?)?.sum(1)?; // (B, N, F)
         Ok((recon, alpha))
     }

@@ -71,9 +71,8 @@ impl SlotAttention {
             let prev = slots.clone();
             let q = self.to_q.forward(&self.norm_slots.forward(&slots)?)?;
             let logits = (q.matmul(&kt)? * self.scale)?; // (B, K, N)
-                                                         // Softmax over slots (dim 1): the differentiable composite, since candle's fused
-                                                         // softmax only covers the last dimension and has no backward pass.
-            let attn = candle_nn::ops::softmax(&logits, 1)?;
+                                                         // Softmax over slots (dim 1), which candle's fused kernel does not cover.
+            let attn = crate::nn::fused::softmax(&logits, 1)?;
             let w = (&attn + self.eps)?;
             let w = w.broadcast_div(&w.sum_keepdim(D::Minus1)?)?;
             let updates = w.matmul(&v)?; // (B, K, D)
