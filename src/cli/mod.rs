@@ -179,6 +179,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         // candle sizes its gemm and rayon pools from this variable; set before the first op.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
+    crate::util::malloc::keep_freed_memory();
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // candle's own pool runs the small elementwise ops and waits for them in a spin barrier:
         // on a shared or small machine the main thread spins until a descheduled worker gets a

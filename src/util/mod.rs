@@ -8,6 +8,7 @@ pub mod fs;
 pub mod hash;
 pub mod hub;
 pub mod log;
+pub mod malloc;
 pub mod progress;
 pub mod rng;
 pub mod zip;
