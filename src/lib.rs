@@ -6,7 +6,7 @@
 //! | paper | module |
 //! |---|---|
 //! | §III-A frozen DINOv2 features `F = B(I)`, CLIP text `z_emb`, dense CLIP `F_CLIP` | [`backbones`] |
-//! | shared layers (LayerNorm with gradients, attention, transformer layer, resampling) | [`nn`] |
+//! | shared layers (fused softmax / LayerNorm / GELU kernels with gradients, attention, transformer layer, resampling) | [`nn`] |
 //! | image, dataset and demonstration formats; training windows | [`data`] |
 //! | §III-A the STORM module: noun-initialised slot attention, MLP decoder, `l_rec`, `l_sem`, `l_pen` | [`slots`] |
 //! | §IV-B simulators (MetaWorld, LIBERO through embedded Python), OOD shifts, instruction nouns (§III-C) | [`envs`] |
