@@ -273,10 +273,12 @@ fn add_bias_matches_broadcast_add_with_gradients() {
         for strided in [false, true] {
             let x = input(shape, 401, strided);
             let what = format!("add_bias {shape:?} strided {strided}");
-            let (y1, g1, p1) = grads(&x, &[bias.clone()], |x, p| {
+            let (y1, g1, p1) = grads(&x, std::slice::from_ref(&bias), |x, p| {
                 fused::add_bias(x, &p[0]).unwrap()
             });
-            let (y2, g2, p2) = grads(&x, &[bias.clone()], |x, p| x.broadcast_add(&p[0]).unwrap());
+            let (y2, g2, p2) = grads(&x, std::slice::from_ref(&bias), |x, p| {
+                x.broadcast_add(&p[0]).unwrap()
+            });
             close(&format!("{what}: value"), &y1, &y2);
             close(&format!("{what}: dx"), &g1, &g2);
             close(&format!("{what}: dbias"), &p1[0], &p2[0]);
@@ -291,10 +293,10 @@ fn broadcast_add_relu_matches_composite_with_gradients() {
         let a = input(&[b, k, h], 500, false);
         let p = input(&[n, h], 501, false);
         let what = format!("broadcast_add_relu ({b}, {k}, {n}, {h})");
-        let (y1, g1, q1) = grads(&a, &[p.clone()], |a, p| {
+        let (y1, g1, q1) = grads(&a, std::slice::from_ref(&p), |a, p| {
             fused::broadcast_add_relu(a, &p[0]).unwrap()
         });
-        let (y2, g2, q2) = grads(&a, &[p.clone()], |a, p| {
+        let (y2, g2, q2) = grads(&a, std::slice::from_ref(&p), |a, p| {
             a.unsqueeze(2)
                 .unwrap()
                 .broadcast_add(&p[0].reshape((1, 1, n, h)).unwrap())
@@ -307,10 +309,10 @@ fn broadcast_add_relu_matches_composite_with_gradients() {
         close(&format!("{what}: dp"), &q1[0], &q2[0]);
         // A strided slot input too (the kernel makes it contiguous).
         let at = input(&[b, h, k], 502, false).transpose(1, 2).unwrap();
-        let (y3, g3, _) = grads(&at, &[p.clone()], |a, p| {
+        let (y3, g3, _) = grads(&at, std::slice::from_ref(&p), |a, p| {
             fused::broadcast_add_relu(a, &p[0]).unwrap()
         });
-        let (y4, g4, _) = grads(&at, &[p.clone()], |a, p| {
+        let (y4, g4, _) = grads(&at, std::slice::from_ref(&p), |a, p| {
             a.unsqueeze(2)
                 .unwrap()
                 .broadcast_add(&p[0].reshape((1, 1, n, h)).unwrap())

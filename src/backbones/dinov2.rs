@@ -216,6 +216,9 @@ impl Layer {
     }
 }
 
+/// Resampled position embeddings by input `(H, W)` and resampling rule.
+type PositionCache = Arc<Mutex<HashMap<(usize, usize, PosInterp), Tensor>>>;
+
 /// A frozen DINOv2 encoder.
 #[derive(Debug, Clone)]
 pub struct Dinov2 {
@@ -231,7 +234,7 @@ pub struct Dinov2 {
     /// Resampled position embeddings per `(H, W)` input size: a running controller sends every
     /// frame at the same size, and resampling the grid costs as much as a block's LayerNorms.
     /// Only filled for frozen weights (no autograd graph), whose embeddings never change.
-    pe_cache: Arc<Mutex<HashMap<(usize, usize, PosInterp), Tensor>>>,
+    pe_cache: PositionCache,
 }
 
 impl Dinov2 {
