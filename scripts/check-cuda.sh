@@ -14,13 +14,15 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${1:-$here/.venv-cuda}"
 python="${PYTHON:-python3}"
-pin="nvidia-cuda-nvcc==13.5.37"
+# nvcc, and CCCL for the <nv/target> header that cuda_fp16.h includes (not in the nvcc wheel).
+pin="nvidia-cuda-nvcc==13.5.37 nvidia-cuda-cccl"
 log() { echo "$(basename "$0" .sh): $*" >&2; }
 
 if [[ "$(cat "$venv/.storm-setup" 2>/dev/null)" != "$pin" ]]; then
   [[ -x "$venv/bin/python" ]] || "$python" -m venv "$venv"
   log "installing $pin"
-  "$venv/bin/python" -m pip install -q --disable-pip-version-check "$pin"
+  # shellcheck disable=SC2086
+  "$venv/bin/python" -m pip install -q --disable-pip-version-check $pin
   printf '%s' "$pin" >"$venv/.storm-setup"
 fi
 cuda_root="$("$venv/bin/python" -c 'import nvidia, os; print(os.path.join(list(nvidia.__path__)[0], "cu13"))')"

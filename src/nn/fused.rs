@@ -588,16 +588,18 @@ fn column_sums(g: &[f32], d: usize) -> Vec<f32> {
         return part(0, rows);
     }
     let per = rows.div_ceil(threads);
-    (0..threads)
+    // Partials collected in order and summed in order: rayon's `reduce` combines them in
+    // whatever tree the work-stealing made, and a resumed training run must repeat its sums
+    // bit for bit.
+    let parts: Vec<Vec<f32>> = (0..threads)
         .into_par_iter()
         .map(|t| part((t * per).min(rows), ((t + 1) * per).min(rows)))
-        .reduce(
-            || vec![0f32; d],
-            |mut a, b| {
-                a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
-                a
-            },
-        )
+        .collect();
+    let mut acc = vec![0f32; d];
+    for p in parts {
+        acc.iter_mut().zip(p).for_each(|(x, y)| *x += y);
+    }
+    acc
 }
 
 /// `y + bias` with `bias` `(D)` broadcast over every leading dimension of `y` `(…, D)` (a
