@@ -324,3 +324,43 @@ fn broadcast_add_relu_matches_composite_with_gradients() {
         close(&format!("{what} strided: da"), &g3, &g4);
     }
 }
+
+/// The reductions across rows (LayerNorm's weight and bias gradients, a bias's column sums, the
+/// decoder's position gradient) give the same bits on any thread count, so that a training run
+/// resumed with other `--threads` continues exactly (tests/policy.rs resumes on another count).
+#[test]
+fn cross_row_gradients_are_the_same_bits_on_any_thread_count() {
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let x = input(&[4, 197, 384], 600, false);
+            let (w, b) = (input(&[384], 601, false), input(&[384], 602, false));
+            let (_, _, ln) = grads(&x, &[w, b], |x, p| {
+                fused::layer_norm(x, &p[0], &p[1], 1e-6).unwrap()
+            });
+            let (_, _, bias) = grads(&x, &[input(&[384], 603, false)], |x, p| {
+                fused::add_bias(x, &p[0]).unwrap()
+            });
+            let a = input(&[4, 7, 130], 604, false);
+            let (_, _, pos) = grads(&a, &[input(&[64, 130], 605, false)], |a, p| {
+                fused::broadcast_add_relu(a, &p[0]).unwrap()
+            });
+            [ln, bias, pos]
+                .concat()
+                .iter()
+                .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect::<Vec<_>>()
+        })
+    };
+    let one = run(1);
+    for threads in [2, 3] {
+        let many = run(threads);
+        for (i, (a, b)) in one.iter().zip(&many).enumerate() {
+            let same = a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+            assert!(same, "gradient {i}: 1 thread vs {threads} differ");
+        }
+    }
+}

@@ -22,6 +22,36 @@ use rayon::prelude::*;
 /// Below this many elements an op runs on the calling thread only.
 pub const PAR_MIN: usize = 1 << 15;
 
+/// Cross-row reductions (LayerNorm's weight and bias gradients, a bias's column sums, the decoder's
+/// position gradient) are split into this many partial sums, summed in order, however many
+/// threads run them: the result is then the same bits on 1 or 16 threads, which exact resume on
+/// another thread count needs (rayon's `reduce` tree, or a split by thread count, is not).
+const REDUCE_PARTS: usize = 8;
+
+/// Run `work(first_row, rows_chunk)` over `out`, rows of `row` elements, as [`REDUCE_PARTS`]
+/// chunks (fewer when there are fewer rows), in parallel when `parallel`; the partials come
+/// back in row order.
+fn partials<T: Send>(
+    out: &mut [f32],
+    row: usize,
+    parallel: bool,
+    work: impl Fn(usize, &mut [f32]) -> T + Sync + Send,
+) -> Vec<T> {
+    let rows = out.len() / row.max(1);
+    let per = rows.div_ceil(REDUCE_PARTS).max(1);
+    if parallel && rayon::current_num_threads() > 1 && rows > 1 {
+        out.par_chunks_mut(per * row)
+            .enumerate()
+            .map(|(i, c)| work(i * per, c))
+            .collect()
+    } else {
+        out.chunks_mut(per * row)
+            .enumerate()
+            .map(|(i, c)| work(i * per, c))
+            .collect()
+    }
+}
+
 /// Whether the fused kernels apply to `t` (f32 on the CPU).
 fn fusable(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == DType::F32
@@ -406,16 +436,7 @@ impl CustomOp3 for LayerNormBwd {
             }
             part
         };
-        let threads = rayon::current_num_threads();
-        let parts: Vec<Vec<f32>> = if x.len() < PAR_MIN || threads < 2 || rows < 2 {
-            vec![work(0, dx)]
-        } else {
-            let per_task = rows.div_ceil(threads * 4).max(1);
-            dx.par_chunks_mut(per_task * d)
-                .enumerate()
-                .map(|(i, chunk)| work(i * per_task, chunk))
-                .collect()
-        };
+        let parts = partials(dx, d, x.len() >= PAR_MIN, work);
         for p in parts {
             for (o, v) in dwb.iter_mut().zip(p) {
                 *o += v;
@@ -583,18 +604,14 @@ fn column_sums(g: &[f32], d: usize) -> Vec<f32> {
         }
         acc
     };
-    let threads = rayon::current_num_threads();
-    if g.len() < PAR_MIN || threads < 2 || rows < 2 {
-        return part(0, rows);
-    }
-    let per = rows.div_ceil(threads);
-    // Partials collected in order and summed in order: rayon's `reduce` combines them in
-    // whatever tree the work-stealing made, and a resumed training run must repeat its sums
-    // bit for bit.
-    let parts: Vec<Vec<f32>> = (0..threads)
-        .into_par_iter()
-        .map(|t| part((t * per).min(rows), ((t + 1) * per).min(rows)))
-        .collect();
+    // Fixed partials summed in order ([`REDUCE_PARTS`]): the same bits on any thread count.
+    let per = rows.div_ceil(REDUCE_PARTS).max(1);
+    let chunk = |t: usize| part((t * per).min(rows), ((t + 1) * per).min(rows));
+    let parts: Vec<Vec<f32>> = if g.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
+        (0..REDUCE_PARTS).into_par_iter().map(chunk).collect()
+    } else {
+        (0..REDUCE_PARTS).map(chunk).collect()
+    };
     let mut acc = vec![0f32; d];
     for p in parts {
         acc.iter_mut().zip(p).for_each(|(x, y)| *x += y);
@@ -785,17 +802,8 @@ impl CustomOp2 for BroadcastAddReluBwd {
             }
             part
         };
-        let threads = rayon::current_num_threads();
-        let parts: Vec<Vec<f32>> = if y.len() < PAR_MIN || threads < 2 || bk < 2 {
-            vec![work(0, da)]
-        } else {
-            // One task per thread: each holds an N × H partial sum.
-            let per = bk.div_ceil(threads);
-            da.par_chunks_mut(per * h)
-                .enumerate()
-                .map(|(i, c)| work(i * per, c))
-                .collect()
-        };
+        // Each of the (at most REDUCE_PARTS) tasks holds an N × H partial sum.
+        let parts = partials(da, h, y.len() >= PAR_MIN, work);
         for part in parts {
             dp.iter_mut().zip(part).for_each(|(o, v)| *o += v);
         }
