@@ -4,6 +4,8 @@
 //! the parallel threshold. Tolerance: `|fused − composite| ≤ 2e-5 · (1 + max|composite|)`,
 //! elementwise, for values and for every gradient (f32 rounding of different summation orders).
 
+mod common;
+
 use candle_core::{DType, Device, Tensor, Var, D};
 use storm::nn::fused::{self, Gelu};
 
@@ -20,16 +22,7 @@ fn close(what: &str, got: &Tensor, want: &Tensor) {
         .unwrap()
         .to_scalar::<f32>()
         .unwrap();
-    let diff = (got - want)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = common::max_abs_diff(got, want);
     assert!(
         diff <= TOL * (1.0 + scale),
         "{what}: max |fused − composite| = {diff:e} (scale {scale})"

@@ -91,7 +91,7 @@ pub fn play_episode(
         Ok(())
     };
     keep_video(&obs.frame, &mut video)?;
-    let rec = EpisodeRecording::open(opts)?;
+    let mut rec = EpisodeRecording::open(opts)?;
     let entities = match (opts.masks, opts.keep_frames) {
         (true, true) => Some(env.mask_entities()?),
         (true, false) => {
@@ -111,7 +111,7 @@ pub fn play_episode(
             None => None,
         };
         let action = policy.act(&obs)?;
-        if let Some(r) = &rec {
+        if let Some(r) = rec.as_mut() {
             r.frame(steps, &obs.frame, policy.slot_view())?;
         }
         let step = env.step(&action)?;
@@ -194,7 +194,7 @@ struct EpisodeRecording {
     rec: Recorder,
     camera: String,
     /// The step of the last slot view logged: a view is logged once, when the policy encodes.
-    logged: std::cell::Cell<Option<usize>>,
+    logged: Option<usize>,
 }
 
 impl EpisodeRecording {
@@ -209,7 +209,7 @@ impl EpisodeRecording {
         Ok(Some(Self {
             rec,
             camera,
-            logged: std::cell::Cell::new(None),
+            logged: None,
         }))
     }
 
@@ -217,21 +217,21 @@ impl EpisodeRecording {
         format!("episode/{}", self.camera)
     }
 
-    fn frame(&self, t: usize, frame: &Frame, view: Option<&SlotView>) -> Result<(), EvalError> {
+    fn frame(&mut self, t: usize, frame: &Frame, view: Option<&SlotView>) -> Result<(), EvalError> {
         let Some(img) = frame.images.iter().find(|i| i.camera == self.camera) else {
             return Ok(());
         };
         let (h, w) = (img.height, img.width);
         self.rec.image(&self.entity(), t as u64, &img.rgb, h, w)?;
-        if let Some(v) = view.filter(|v| self.logged.get() != Some(v.step)) {
+        if let Some(v) = view.filter(|v| self.logged != Some(v.step)) {
             let slots = format!("{}/slots", self.entity());
-            if self.logged.get().is_none() {
+            if self.logged.is_none() {
                 self.rec.legend(&slots, &v.labels)?;
             }
             let masks = v.resized(h, w)?;
             self.rec
                 .masks(&slots, v.step as u64, &masks, v.num_slots(), h, w)?;
-            self.logged.set(Some(v.step));
+            self.logged = Some(v.step);
         }
         Ok(())
     }
