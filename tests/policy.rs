@@ -753,3 +753,47 @@ fn a_slot_policy_shows_recordings_the_slot_masks_of_the_frame_it_encoded() {
     policy.reset("open the drawer", 1).unwrap();
     assert!(policy.slot_view().is_none());
 }
+
+#[test]
+fn a_dense_model_and_a_slot_model_share_the_frame_cache_in_either_order() {
+    // `dinov2` caches DINOv2 tokens only; a slot model trained next on the same demos and cache
+    // must still get its dense CLIP features (the table script trains them in this order).
+    use storm::policy::visual::VisualKind;
+    use storm::train::policy::{load_demos, resolve_models, PolicyTrainConfig, PolicyTrainOptions};
+    std::env::set_current_dir(repo()).unwrap();
+    let dev = Device::Cpu;
+    let cache = tmp_dir("policy-shared-cache");
+    let load = |visual: VisualKind| {
+        let mut cfg: PolicyTrainConfig = storm::util::config::load_toml(&cpu_config()).unwrap();
+        cfg.policy.visual = visual;
+        if visual.uses_slots() {
+            cfg.module = Some(module().to_path_buf());
+        }
+        let (models, mc, _) = resolve_models(&cfg, &PolicyTrainOptions::default(), &dev).unwrap();
+        load_demos(demos_few(), &cfg, &models, &mc, &cache, &dev, true).unwrap()
+    };
+    let dense = load(VisualKind::Dinov2);
+    assert!(dense.dense_clip.is_none());
+    let slots = load(VisualKind::Storm);
+    let clip = slots
+        .dense_clip
+        .as_ref()
+        .expect("a slot model's dense CLIP");
+    assert_eq!(
+        clip.dim(0).unwrap(),
+        slots.features.as_ref().unwrap().dim(0).unwrap()
+    );
+    let diff = dense
+        .features
+        .as_ref()
+        .unwrap()
+        .sub(slots.features.as_ref().unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert_eq!(diff, 0.0, "both read the same cached DINOv2 tokens");
+}

@@ -154,6 +154,53 @@ fn tensor_rows<T: candle_core::WithDType>(
         })
 }
 
+/// The demo frames of one [`load_demos`] call and where their per-frame features are cached.
+struct FrameCache<'a> {
+    cache_root: &'a Path,
+    frame_ids: &'a [String],
+    images: &'a HashMap<String, RgbImage>,
+    batch: usize,
+    quiet: bool,
+    device: &'a Device,
+}
+
+impl FrameCache<'_> {
+    /// Every frame's `field` (computed batch by batch for frames the cache under `key` lacks),
+    /// stacked in `frame_ids` order.
+    fn field(
+        &self,
+        key: &serde_json::Value,
+        field: &str,
+        label: &'static str,
+        compute: impl Fn(&[&RgbImage]) -> Result<Tensor>,
+    ) -> Result<Tensor> {
+        let mut cache = FeatureCache::open(self.cache_root, key)?;
+        let bar = crate::util::progress::bar(cache.missing(self.frame_ids).len() as u64, label);
+        if self.quiet {
+            bar.finish_and_clear();
+        }
+        cache.fill(
+            self.frame_ids,
+            self.batch,
+            |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
+                let imgs: Vec<&RgbImage> = chunk.iter().map(|id| &self.images[id]).collect();
+                let out = compute(&imgs)?;
+                (0..chunk.len())
+                    .map(|i| Ok(HashMap::from([(field.to_string(), out.get(i)?)])))
+                    .collect()
+            },
+            |n| bar.inc(n as u64),
+        )?;
+        bar.finish_and_clear();
+        let rows = self
+            .frame_ids
+            .iter()
+            .map(|id| cache.get(id, field, self.device))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        Ok(Tensor::stack(&rows, 0)?.to_dtype(DType::F32)?)
+    }
+}
+
 /// Read every episode of `root`, check they agree with each other and with the policy, and fill
 /// the frame feature cache for the visual model.
 pub fn load_demos(
@@ -277,57 +324,48 @@ pub fn load_demos(
         state.extend(st);
     }
     let (features, dense_clip) = if needs_images {
-        let key = serde_json::json!({
+        let demos_dir = root
+            .canonicalize()
+            .unwrap_or_else(|_| root.to_path_buf())
+            .display()
+            .to_string();
+        // One cache per backbone output, so that a model that needs only DINOv2 (`dinov2`) and
+        // one that also needs dense CLIP (the slot models' refinement) share the DINOv2 entries
+        // and neither finds the other's entries lacking a field. The DINOv2 key still names the
+        // CLIP model as it did when both lived in it, so caches written then stay valid.
+        let dino_key = serde_json::json!({
             "kind": "stage2-frames", "camera": camera,
             "dinov2": models.dinov2_weights.fingerprint()?, "clip": models.clip_weights.fingerprint()?,
             "image_size": models.grid, "clip_size": models.clip_size,
             "dense": models_cfg.dense, "pos_interp": models_cfg.pos_interp,
-            "demos": root.canonicalize().unwrap_or_else(|_| root.to_path_buf()).display().to_string(),
+            "demos": demos_dir,
         });
-        let mut cache = FeatureCache::open(cache_root, &key)?;
-        let bar = crate::util::progress::bar(
-            cache.missing(&frame_ids).len() as u64,
-            "caching frame features",
-        );
-        if quiet {
-            bar.finish_and_clear();
-        }
-        let with_clip = vk.uses_slots();
-        cache.fill(
-            &frame_ids,
-            models_cfg.feature_batch,
-            |chunk| -> Result<Vec<HashMap<String, Tensor>>> {
-                let imgs: Vec<&RgbImage> = chunk.iter().map(|id| &images_by_id[id]).collect();
-                let dino = models.dinov2_features(&imgs, device)?;
-                let clip = if with_clip {
-                    Some(models.clip_features(&imgs, device)?)
-                } else {
-                    None
-                };
-                (0..chunk.len())
-                    .map(|i| {
-                        let mut m = HashMap::from([("dinov2".to_string(), dino.get(i)?)]);
-                        if let Some(c) = &clip {
-                            m.insert("clip".to_string(), c.get(i)?);
-                        }
-                        Ok(m)
-                    })
-                    .collect()
-            },
-            |n| bar.inc(n as u64),
-        )?;
-        bar.finish_and_clear();
-        let get = |field: &str| -> Result<Tensor> {
-            let rows = frame_ids
-                .iter()
-                .map(|id| cache.get(id, field, device))
-                .collect::<std::result::Result<Vec<_>, _>>()?;
-            Ok(Tensor::stack(&rows, 0)?.to_dtype(DType::F32)?)
+        let ctx = FrameCache {
+            cache_root,
+            frame_ids: &frame_ids,
+            images: &images_by_id,
+            batch: models_cfg.feature_batch,
+            quiet,
+            device,
         };
-        (
-            Some(get("dinov2")?),
-            if with_clip { Some(get("clip")?) } else { None },
-        )
+        let features = ctx.field(&dino_key, "dinov2", "caching frame features", |imgs| {
+            models.dinov2_features(imgs, device)
+        })?;
+        let dense_clip = if vk.uses_slots() {
+            let clip_key = serde_json::json!({
+                "kind": "stage2-dense-clip", "camera": camera,
+                "clip": models.clip_weights.fingerprint()?, "clip_size": models.clip_size,
+                "dense": models_cfg.dense, "demos": demos_dir,
+            });
+            Some(
+                ctx.field(&clip_key, "clip", "caching dense CLIP features", |imgs| {
+                    models.clip_features(imgs, device)
+                })?,
+            )
+        } else {
+            None
+        };
+        (Some(features), dense_clip)
     } else {
         (None, None)
     };
