@@ -22,7 +22,7 @@
 # tasks must not be reused for more).
 #
 # Knobs (environment): OUT, TASKS, MODELS, SHIFTS, DEMOS, EPISODES, HORIZON, STEPS, S1_EPISODES,
-# S1_SHIFTS, THREADS, STORM (the binary), NICE (the nice level; 10 on a shared machine).
+# S1_SHIFTS, THREADS, EVAL_WORKERS, EVAL_THREADS, STORM (the binary), NICE (the nice level; 10 on a shared machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -38,6 +38,10 @@ STEPS=${STEPS:-2000}
 S1_EPISODES=${S1_EPISODES:-8}
 S1_SHIFTS=${S1_SHIFTS:-none}
 THREADS=${THREADS:-2}
+# Evaluation plays episodes in EVAL_WORKERS processes of EVAL_THREADS threads each: the simulator
+# and its renderer are single-threaded, so two one-thread workers finish sooner than one with two.
+EVAL_WORKERS=${EVAL_WORKERS:-2}
+EVAL_THREADS=${EVAL_THREADS:-1}
 NICE=${NICE:-10}
 export CANDLE_NUM_THREADS=1 # gemm on $THREADS, elementwise on 1: the README's best setting here
 
@@ -99,7 +103,8 @@ done
 # 4. Evaluation on unseen seeds (1,000,000 + k), ID and each shift; resumes by itself.
 for m in $MODELS; do
   timed "eval-$m" s eval --policy "$OUT/policy-$m" --tasks "$TASKS" --shifts "$SHIFTS" \
-    --episodes "$EPISODES" --horizon "$HORIZON" --threads "$THREADS" --out "$OUT/eval-$m"
+    --episodes "$EPISODES" --horizon "$HORIZON" --workers "$EVAL_WORKERS" --threads "$EVAL_THREADS" \
+    --out "$OUT/eval-$m"
 done
 
 # 5. The table (deltas against frozen DINOv2, `~` where the intervals overlap).

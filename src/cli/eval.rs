@@ -299,6 +299,10 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
                 .arg(&venv)
                 .arg("--precision")
                 .arg(crate::nn::precision::current().as_str())
+                // The threads of this process (the inherited RAYON_NUM_THREADS sizes rayon's
+                // pool, but MKL's is set from the flag).
+                .arg("--threads")
+                .arg(rayon::current_num_threads().to_string())
                 .arg("eval")
                 .arg("--worker-of")
                 .arg(&dir)
