@@ -15,7 +15,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${1:-$here/.venv-cuda}"
 python="${PYTHON:-python3}"
 # nvcc, and CCCL for the <nv/target> header that cuda_fp16.h includes (not in the nvcc wheel).
-pin="nvidia-cuda-nvcc==13.5.37 nvidia-cuda-cccl"
+pin="nvidia-cuda-nvcc==13.5.37 nvidia-cuda-cccl==13.3.5.0.6"
 log() { echo "$(basename "$0" .sh): $*" >&2; }
 
 if [[ "$(cat "$venv/.storm-setup" 2>/dev/null)" != "$pin" ]]; then
