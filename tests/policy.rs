@@ -783,17 +783,9 @@ fn a_dense_model_and_a_slot_model_share_the_frame_cache_in_either_order() {
         clip.dim(0).unwrap(),
         slots.features.as_ref().unwrap().dim(0).unwrap()
     );
-    let diff = dense
-        .features
-        .as_ref()
-        .unwrap()
-        .sub(slots.features.as_ref().unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = common::max_abs_diff(
+        dense.features.as_ref().unwrap(),
+        slots.features.as_ref().unwrap(),
+    );
     assert_eq!(diff, 0.0, "both read the same cached DINOv2 tokens");
 }
