@@ -329,16 +329,14 @@ pub fn load_demos(
             .unwrap_or_else(|_| root.to_path_buf())
             .display()
             .to_string();
-        // One cache per backbone output, so that a model that needs only DINOv2 (`dinov2`) and
-        // one that also needs dense CLIP (the slot models' refinement) share the DINOv2 entries
-        // and neither finds the other's entries lacking a field. The DINOv2 key still names the
-        // CLIP model as it did when both lived in it, so caches written then stay valid.
+        // One cache per backbone output, each keyed by what changes that output only, so that
+        // a model that needs only DINOv2 (`dinov2`) and one that also needs dense CLIP (the slot
+        // models' refinement) share the DINOv2 entries and neither finds the other's entries
+        // lacking a field.
         let dino_key = serde_json::json!({
-            "kind": "stage2-frames", "camera": camera,
-            "dinov2": models.dinov2_weights.fingerprint()?, "clip": models.clip_weights.fingerprint()?,
-            "image_size": models.grid, "clip_size": models.clip_size,
-            "dense": models_cfg.dense, "pos_interp": models_cfg.pos_interp,
-            "demos": demos_dir,
+            "kind": "stage2-dinov2", "camera": camera,
+            "dinov2": models.dinov2_weights.fingerprint()?, "image_size": models.grid,
+            "pos_interp": models_cfg.pos_interp, "demos": demos_dir,
         });
         let ctx = FrameCache {
             cache_root,
