@@ -150,6 +150,34 @@ fn same_seeds_give_same_outcomes_and_a_killed_run_resumes_to_the_same_results() 
 }
 
 #[test]
+fn a_finished_evaluation_grows_by_a_shift_and_episodes_playing_only_the_new_ones() {
+    let (whole, grown) = (dir("grow-whole"), dir("grow-grown"));
+    ok(&eval(&whole, "expert", &[]));
+    ok(&eval(
+        &grown,
+        "expert",
+        &["--episodes", "2", "--shifts", "none"],
+    ));
+    let first = outcomes(&grown);
+    assert_eq!(first.len(), 2);
+    // The same command with a shift column and an episode more: the two finished episodes are
+    // kept, the four new ones played, and the whole is the run that had them all from the start.
+    let err = ok(&eval(&grown, "expert", &[]));
+    assert!(
+        err.contains("adds shifts lighting:dark; episodes 2..3"),
+        "{err}"
+    );
+    assert!(err.contains("resuming: 2 of 6"), "{err}");
+    let all = outcomes(&grown);
+    assert_eq!(all.len(), 6, "no episode played twice");
+    assert!(first.iter().all(|r| all.contains(r)));
+    assert_eq!(all, outcomes(&whole));
+    assert_eq!(results(&grown), results(&whole));
+    let m = json(&std::fs::read_to_string(grown.join("eval.json")).unwrap());
+    assert_eq!(m["episodes"], 3);
+}
+
+#[test]
 fn a_worker_killed_mid_episode_is_recorded_and_retried_never_counted() {
     let (clean, crash, lost) = (dir("clean"), dir("crash"), dir("lost"));
     ok(&eval(&clean, "expert", &[]));
@@ -318,8 +346,22 @@ fn bad_input_is_refused_before_any_rollout() {
     ));
     assert!(err.contains("another evaluation"), "{err}");
     assert!(err.contains("policy"), "{err}");
-    let err = failed(&eval(&d, "zero", &["--episodes", "2", "--shifts", "none"]));
+    // More episodes into a sharded run is not a growth (the shards would deal the grid anew).
+    let err = failed(&eval(
+        &d,
+        "zero",
+        &["--episodes", "2", "--shifts", "none", "--shard", "0/2"],
+    ));
     assert!(err.contains("episodes: 1 there, 2 now"), "{err}");
+    assert!(err.contains("shard"), "{err}");
+    // Fewer shifts than the folder holds is another evaluation too.
+    let g = dir("bad-grown");
+    ok(&eval(&g, "zero", &["--episodes", "1"]));
+    let err = failed(&eval(&g, "zero", &["--episodes", "1", "--shifts", "none"]));
+    assert!(
+        err.contains("another evaluation") && err.contains("shifts"),
+        "{err}"
+    );
     assert_eq!(
         std::fs::read_to_string(d.join("episodes.jsonl")).unwrap(),
         before

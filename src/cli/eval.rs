@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 
 use crate::envs::{python, Shift};
 use crate::eval::plan::{check_seed_overlap, grid, Shard};
-use crate::eval::records::{item_states, ItemState, Manifest, RecordLog, Status, FORMAT};
+use crate::eval::records::{item_states, Claim, ItemState, Manifest, RecordLog, Status, FORMAT};
 use crate::eval::results::Results;
 use crate::eval::rollout::{learned_info, policy_for};
 use crate::eval::sim::SimSettings;
@@ -48,7 +48,9 @@ pub struct Args {
     /// (default: the suite's; else none).
     #[arg(long, value_delimiter = ',')]
     pub shifts: Option<Vec<Shift>>,
-    /// Evaluation folder: eval.json, episodes.jsonl, results.json, results.md, videos/.
+    /// Evaluation folder: eval.json, episodes.jsonl, results.json, results.md, videos/. A rerun
+    /// into it resumes; one with more tasks, shifts or episodes (an unsharded run, all else the
+    /// same) grows it, keeping the episodes already played.
     #[arg(long, required_unless_present = "worker_of")]
     pub out: Option<PathBuf>,
     /// Worker processes.
@@ -256,7 +258,13 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
     }
     let m = manifest(&args, venv)?;
     let dir = args.out.clone().expect("clap requires --out");
-    m.claim(&dir)?;
+    if let Claim::Grown(added) = m.claim(&dir)? {
+        eprintln!(
+            "growing the evaluation in {}: adds {}",
+            dir.display(),
+            added.join("; ")
+        );
+    }
     let (mut log, mut records) = RecordLog::open(&dir)?;
     let items = m
         .shard

@@ -95,12 +95,60 @@ impl Manifest {
         })
     }
 
-    /// Claim `dir` for this evaluation: create it with `eval.json`, or accept it when it holds
-    /// the same evaluation (a resume). A folder holding anything else is refused.
-    pub fn claim(&self, dir: &Path) -> Result<(), EvalError> {
+    /// What `self` adds to `old` when it is `old` grown by tasks, shifts or episodes and nothing
+    /// else (the policy, simulator, seeds and attempts the same, neither sharded): `None` when it
+    /// is not such a growth. Episode k keeps seed `seed_base + k` whatever the grid, so every
+    /// record of `old` is an episode of `self`, played as `self` would play it.
+    pub fn growth_of(&self, old: &Manifest) -> Option<Vec<String>> {
+        const GROWS: [&str; 3] = ["episodes", "shifts", "tasks"];
+        let diff = self.differences(old);
+        if diff.is_empty()
+            || !diff.iter().all(|k| GROWS.contains(&k.as_str()))
+            || self.shard != Shard::WHOLE
+            || old.shard != Shard::WHOLE
+            || self.episodes < old.episodes
+            || !old.tasks.iter().all(|t| self.tasks.contains(t))
+            || !old.shifts.iter().all(|s| self.shifts.contains(s))
+        {
+            return None;
+        }
+        let mut added = Vec::new();
+        let tasks: Vec<&str> = self
+            .tasks
+            .iter()
+            .filter(|t| !old.tasks.contains(t))
+            .map(|t| t.as_str())
+            .collect();
+        if !tasks.is_empty() {
+            added.push(format!("tasks {}", tasks.join(", ")));
+        }
+        let shifts: Vec<String> = self
+            .shifts
+            .iter()
+            .filter(|s| !old.shifts.contains(s))
+            .map(|s| s.to_string())
+            .collect();
+        if !shifts.is_empty() {
+            added.push(format!("shifts {}", shifts.join(", ")));
+        }
+        if self.episodes > old.episodes {
+            added.push(format!("episodes {}..{}", old.episodes, self.episodes));
+        }
+        Some(added)
+    }
+
+    /// Claim `dir` for this evaluation: create it with `eval.json`, accept it when it holds the
+    /// same evaluation (a resume), or grow it when it holds this evaluation on fewer tasks,
+    /// shifts or episodes (a column added to a finished table keeps the episodes already played).
+    /// A folder holding anything else is refused.
+    pub fn claim(&self, dir: &Path) -> Result<Claim, EvalError> {
         let path = dir.join(MANIFEST);
         if path.is_file() {
             let old = Self::read(dir)?;
+            if let Some(added) = self.growth_of(&old) {
+                self.write(dir)?;
+                return Ok(Claim::Grown(added));
+            }
             let diff = self.differences(&old);
             if !diff.is_empty() {
                 let show: Vec<String> = diff
@@ -123,7 +171,7 @@ impl Manifest {
                 // Only the video count changed: keep the new one for the rest of the run.
                 self.write(dir)?;
             }
-            return Ok(());
+            return Ok(Claim::Resumed);
         }
         if dir.exists() {
             let mut entries = std::fs::read_dir(dir).map_err(EvalError::io(dir))?;
@@ -136,7 +184,8 @@ impl Manifest {
                 });
             }
         }
-        self.write(dir)
+        self.write(dir)?;
+        Ok(Claim::New)
     }
 
     fn write(&self, dir: &Path) -> Result<(), EvalError> {
@@ -144,6 +193,15 @@ impl Manifest {
         let text = serde_json::to_string_pretty(self).expect("manifest serialises");
         crate::util::fs::atomic_write(&path, text.as_bytes()).map_err(EvalError::io(&path))
     }
+}
+
+/// How [`Manifest::claim`] took its folder.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Claim {
+    New,
+    Resumed,
+    /// The folder's evaluation grown by these (`tasks …`, `shifts …`, `episodes a..b`).
+    Grown(Vec<String>),
 }
 
 fn short(v: &Value) -> String {
