@@ -1,14 +1,15 @@
 //! `storm report DIR... [--baseline NAME] --out R.md`: merge evaluation folders (shards of one
 //! evaluation, and evaluations of several visual models) into the paper's table layout (Table II
 //! with MetaWorld and LIBERO runs; Tables III / IV with MetaWorld runs alone), with deltas
-//! against the baseline and the differences the Wilson intervals cannot resolve flagged.
+//! against the baseline and the differences the Wilson intervals cannot resolve flagged, then
+//! the same comparison per setting (`none` and each shift).
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 
 use crate::eval::records::{read_records, Manifest};
-use crate::eval::results::{comparison_table, Results};
+use crate::eval::results::{comparison_table, per_setting_table, Results};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -56,6 +57,8 @@ pub fn run(args: Args) -> Result<()> {
         .collect::<Result<Vec<_>, _>>()?;
     let mut md = format!("# {}\n\n", args.title);
     md.push_str(&comparison_table(&results, args.baseline.as_deref())?);
+    md.push_str("\n## Per setting\n\n");
+    md.push_str(&per_setting_table(&results, args.baseline.as_deref()));
     for r in &results {
         md.push('\n');
         md.push_str(&r.markdown().replacen("# ", "## ", 1));

@@ -1,7 +1,8 @@
 //! Success rates from episode records: per (task, shift) with its Wilson 95% interval and n,
 //! the ID and OOD means, `results.json` / `results.md` of one evaluation, and the merged tables
 //! of `storm report` (rows = visual models, columns = simulator × {ID, OOD}: the layout of the
-//! paper's Table II, and of Tables III / IV when only MetaWorld runs are merged).
+//! paper's Table II, and of Tables III / IV when only MetaWorld runs are merged; then the same
+//! rows per setting, so that one shift's collapse is not averaged away in OOD).
 //!
 //! Definitions (written into every table):
 //! - ID = the mean over tasks of the success rate with shift `none`.
@@ -371,23 +372,7 @@ pub fn comparison_table(results: &[Results], baseline: Option<&str>) -> Result<S
                     .filter(|b| b != name)
                     .and_then(|b| by.get(&(b, *env)))
                     .and_then(|r| pick(r, ood));
-                let text = match (&this, &base) {
-                    (Some(t), Some(b)) => match (t.mean, b.mean) {
-                        (Some(x), Some(y)) => {
-                            let flag = if t.pooled.overlaps(&b.pooled) {
-                                unresolved = true;
-                                "~"
-                            } else {
-                                ""
-                            };
-                            format!("{} ({flag}{:+.1})", pct(x), 100.0 * (x - y))
-                        }
-                        (Some(x), None) => pct(x),
-                        _ => "–".into(),
-                    },
-                    (Some(t), None) => t.mean.map_or("–".into(), pct),
-                    (None, _) => "–".into(),
-                };
+                let text = versus(this.as_ref(), base.as_ref(), false, &mut unresolved);
                 md.push_str(&format!(" {text} |"));
             }
         }
@@ -407,6 +392,94 @@ pub fn comparison_table(results: &[Results], baseline: Option<&str>) -> Result<S
         }
     ));
     Ok(md)
+}
+
+/// One cell of a comparison: `this` mean (with its pooled Wilson interval when `interval`), and
+/// its difference to `base` in points, `~`-flagged (and `unresolved` set) when the two pooled
+/// intervals overlap.
+fn versus(
+    this: Option<&Mean>,
+    base: Option<&Mean>,
+    interval: bool,
+    unresolved: &mut bool,
+) -> String {
+    let Some(t) = this else { return "–".into() };
+    let Some(x) = t.mean else { return "–".into() };
+    let own = if interval { mean_text(t) } else { pct(x) };
+    match base.and_then(|b| b.mean.map(|y| (b, y))) {
+        Some((b, y)) => {
+            let flag = if t.pooled.overlaps(&b.pooled) {
+                *unresolved = true;
+                "~"
+            } else {
+                ""
+            };
+            format!("{own} ({flag}{:+.1})", 100.0 * (x - y))
+        }
+        None => own,
+    }
+}
+
+/// The per-setting companion of [`comparison_table`]: for each simulator, one row per visual
+/// model and one column per setting (`none` and each shift, in the order the evaluations list
+/// them), each cell the mean over tasks with its pooled Wilson interval and n, and its delta to
+/// `baseline`. The OOD column of the main table averages these shift columns, which can hide a
+/// collapse under one shift behind robustness to another: this table shows which.
+pub fn per_setting_table(results: &[Results], baseline: Option<&str>) -> String {
+    let mut md = String::new();
+    let mut unresolved = false;
+    for (env, label) in ENV_ORDER {
+        let rows: Vec<&Results> = results.iter().filter(|r| r.env == env).collect();
+        if rows.is_empty() {
+            continue;
+        }
+        let mut shifts: Vec<Shift> = Vec::new();
+        for r in &rows {
+            for (s, _) in &r.per_shift {
+                if !shifts.contains(s) {
+                    shifts.push(*s);
+                }
+            }
+        }
+        md.push_str(&format!("| {label} |"));
+        for s in &shifts {
+            md.push_str(&format!(" {s} |"));
+        }
+        md.push_str("\n|---|");
+        md.push_str(&"---|".repeat(shifts.len()));
+        md.push('\n');
+        let mean = |r: &Results, s: Shift| -> Option<Mean> {
+            r.per_shift
+                .iter()
+                .find(|(t, _)| *t == s)
+                .map(|(_, m)| m.clone())
+        };
+        let base = baseline.and_then(|b| rows.iter().find(|r| r.name == b));
+        for r in &rows {
+            md.push_str(&format!("| {} |", r.name));
+            for &s in &shifts {
+                let b = base.filter(|b| b.name != r.name).and_then(|b| mean(b, s));
+                let text = versus(mean(r, s).as_ref(), b.as_ref(), true, &mut unresolved);
+                md.push_str(&format!(" {text} |"));
+            }
+            md.push('\n');
+        }
+        md.push('\n');
+    }
+    md.push_str(&format!(
+        "Success rate (%) per setting: the mean over tasks [Wilson 95% interval of the pooled \
+         episodes] and n.{}{}\n",
+        match baseline {
+            Some(b) => format!(" In parentheses: the difference to {b} in points."),
+            None => String::new(),
+        },
+        if unresolved {
+            " `~`: the two intervals overlap (a difference these episodes cannot resolve)."
+        } else {
+            ""
+        }
+    ));
+    md
 }
 
 #[cfg(test)]
@@ -560,7 +633,7 @@ mod tests {
             .map(|i| ok(&i.task, i.shift, i.episode, true))
             .collect();
         let best = Results::from_runs(&[(manifest("best", Shard::WHOLE), all)]).unwrap();
-        let t = comparison_table(&[whole.clone(), best], Some("m")).unwrap();
+        let t = comparison_table(&[whole.clone(), best.clone()], Some("m")).unwrap();
         assert!(
             t.contains("| Visual model | MetaWorld ID ↑ | MetaWorld OOD ↑ |"),
             "{t}"
@@ -572,6 +645,20 @@ mod tests {
             "{t}"
         );
         assert!(t.contains("cannot resolve"), "{t}");
+        // Per setting: `none` and texture as columns, means with intervals and deltas.
+        let p = per_setting_table(&[whole.clone(), best.clone()], Some("m"));
+        assert!(p.contains("| MetaWorld | none | texture |"), "{p}");
+        let cell = |m: &Mean| mean_text(m);
+        let (m_none, m_tex) = (&whole.per_shift[0].1, &whole.per_shift[1].1);
+        assert!(
+            p.contains(&format!("| m | {} | {} |", cell(m_none), cell(m_tex))),
+            "{p}"
+        );
+        assert!(
+            p.contains("| best | 100.0 [67.6, 100.0] n=8 (~+12.5) |"),
+            "{p}"
+        );
+        assert!(p.contains("difference to m"), "{p}");
         assert!(comparison_table(&[whole], Some("x")).is_err());
     }
 }
