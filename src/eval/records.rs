@@ -112,25 +112,26 @@ impl Manifest {
         {
             return None;
         }
-        let mut added = Vec::new();
-        let tasks: Vec<&str> = self
-            .tasks
-            .iter()
-            .filter(|t| !old.tasks.contains(t))
-            .map(|t| t.as_str())
-            .collect();
-        if !tasks.is_empty() {
-            added.push(format!("tasks {}", tasks.join(", ")));
+        // "tasks a, b" / "shifts x" for what `new` lists beyond `old`.
+        fn beyond<T: PartialEq + std::fmt::Display>(
+            what: &str,
+            new: &[T],
+            old: &[T],
+        ) -> Option<String> {
+            let more: Vec<String> = new
+                .iter()
+                .filter(|x| !old.contains(x))
+                .map(|x| x.to_string())
+                .collect();
+            (!more.is_empty()).then(|| format!("{what} {}", more.join(", ")))
         }
-        let shifts: Vec<String> = self
-            .shifts
-            .iter()
-            .filter(|s| !old.shifts.contains(s))
-            .map(|s| s.to_string())
-            .collect();
-        if !shifts.is_empty() {
-            added.push(format!("shifts {}", shifts.join(", ")));
-        }
+        let mut added: Vec<String> = [
+            beyond("tasks", &self.tasks, &old.tasks),
+            beyond("shifts", &self.shifts, &old.shifts),
+        ]
+        .into_iter()
+        .flatten()
+        .collect();
         if self.episodes > old.episodes {
             added.push(format!("episodes {}..{}", old.episodes, self.episodes));
         }
