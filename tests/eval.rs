@@ -160,14 +160,39 @@ fn a_finished_evaluation_grows_by_a_shift_and_episodes_playing_only_the_new_ones
     ));
     let first = outcomes(&grown);
     assert_eq!(first.len(), 2);
-    // The same command with a shift column and an episode more: the two finished episodes are
-    // kept, the four new ones played, and the whole is the run that had them all from the start.
-    let err = ok(&eval(&grown, "expert", &[]));
+    assert!(grown.join("results.json").exists());
+    // The same command with a shift column and an episode more, killed as soon as it has grown
+    // the folder: the smaller grid's results are gone, not left beside the larger manifest.
+    let mut child = eval_cmd(&grown, "expert", &[])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    while !std::fs::read_to_string(grown.join("eval.json"))
+        .is_ok_and(|t| t.contains("lighting:dark"))
+    {
+        assert!(t0.elapsed() < Duration::from_secs(120), "never grew");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    let o = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
     assert!(
         err.contains("adds shifts lighting:dark; episodes 2..3"),
         "{err}"
     );
-    assert!(err.contains("resuming: 2 of 6"), "{err}");
+    let before = std::fs::read_to_string(grown.join("episodes.jsonl"))
+        .unwrap()
+        .lines()
+        .count();
+    assert!(before < 6, "killed too late to test anything");
+    assert!(!grown.join("results.json").exists());
+    assert!(!grown.join("results.md").exists());
+    // Rerun: the finished episodes are kept, the new ones played, and the whole is the run that
+    // had them all from the start.
+    let err = ok(&eval(&grown, "expert", &[]));
+    assert!(err.contains(&format!("resuming: {before} of 6")), "{err}");
     let all = outcomes(&grown);
     assert_eq!(all.len(), 6, "no episode played twice");
     assert!(first.iter().all(|r| all.contains(r)));

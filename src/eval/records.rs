@@ -22,6 +22,10 @@ use crate::util::log::MetricsLog;
 
 pub const MANIFEST: &str = "eval.json";
 pub const RECORDS: &str = "episodes.jsonl";
+/// The summaries written when an evaluation finishes (`Results::write`): derived from the
+/// records, so a grown evaluation removes them until its larger grid is played.
+pub const RESULTS_JSON: &str = "results.json";
+pub const RESULTS_MD: &str = "results.md";
 /// Bumped when the manifest or record layout changes.
 pub const FORMAT: u32 = 1;
 
@@ -101,37 +105,33 @@ impl Manifest {
     /// record of `old` is an episode of `self`, played as `self` would play it.
     pub fn growth_of(&self, old: &Manifest) -> Option<Vec<String>> {
         const GROWS: [&str; 3] = ["episodes", "shifts", "tasks"];
+        // What `new` lists that `old` does not.
+        fn beyond<T: PartialEq + std::fmt::Display>(new: &[T], old: &[T]) -> Vec<String> {
+            new.iter()
+                .filter(|x| !old.contains(x))
+                .map(|x| x.to_string())
+                .collect()
+        }
         let diff = self.differences(old);
+        // `shard` is not in GROWS, so past this check both manifests have the same shard.
         if diff.is_empty()
             || !diff.iter().all(|k| GROWS.contains(&k.as_str()))
             || self.shard != Shard::WHOLE
-            || old.shard != Shard::WHOLE
             || self.episodes < old.episodes
-            || !old.tasks.iter().all(|t| self.tasks.contains(t))
-            || !old.shifts.iter().all(|s| self.shifts.contains(s))
+            || !beyond(&old.tasks, &self.tasks).is_empty()
+            || !beyond(&old.shifts, &self.shifts).is_empty()
         {
             return None;
         }
-        // "tasks a, b" / "shifts x" for what `new` lists beyond `old`.
-        fn beyond<T: PartialEq + std::fmt::Display>(
-            what: &str,
-            new: &[T],
-            old: &[T],
-        ) -> Option<String> {
-            let more: Vec<String> = new
-                .iter()
-                .filter(|x| !old.contains(x))
-                .map(|x| x.to_string())
-                .collect();
-            (!more.is_empty()).then(|| format!("{what} {}", more.join(", ")))
+        let mut added = Vec::new();
+        for (what, more) in [
+            ("tasks", beyond(&self.tasks, &old.tasks)),
+            ("shifts", beyond(&self.shifts, &old.shifts)),
+        ] {
+            if !more.is_empty() {
+                added.push(format!("{what} {}", more.join(", ")));
+            }
         }
-        let mut added: Vec<String> = [
-            beyond("tasks", &self.tasks, &old.tasks),
-            beyond("shifts", &self.shifts, &old.shifts),
-        ]
-        .into_iter()
-        .flatten()
-        .collect();
         if self.episodes > old.episodes {
             added.push(format!("episodes {}..{}", old.episodes, self.episodes));
         }
@@ -147,6 +147,13 @@ impl Manifest {
         if path.is_file() {
             let old = Self::read(dir)?;
             if let Some(added) = self.growth_of(&old) {
+                // The old grid's summaries would outlive it if this run stops early.
+                for name in [RESULTS_JSON, RESULTS_MD] {
+                    let p = dir.join(name);
+                    if p.exists() {
+                        std::fs::remove_file(&p).map_err(EvalError::io(&p))?;
+                    }
+                }
                 self.write(dir)?;
                 return Ok(Claim::Grown(added));
             }

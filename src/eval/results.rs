@@ -18,7 +18,9 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::plan::{grid, Shard};
-use super::records::{item_states, EpisodeRecord, ItemState, Manifest, Status};
+use super::records::{
+    item_states, EpisodeRecord, ItemState, Manifest, Status, RESULTS_JSON, RESULTS_MD,
+};
 use super::stats::Rate;
 use super::EvalError;
 use crate::envs::Shift;
@@ -274,8 +276,8 @@ impl Results {
     /// Write `results.json` and `results.md` into `dir`, atomically.
     pub fn write(&self, dir: &Path) -> Result<(), EvalError> {
         for (name, text) in [
-            ("results.json", self.to_json()),
-            ("results.md", self.markdown()),
+            (RESULTS_JSON, self.to_json()),
+            (RESULTS_MD, self.markdown()),
         ] {
             let p = dir.join(name);
             crate::util::fs::atomic_write(&p, text.as_bytes()).map_err(EvalError::io(&p))?;
@@ -448,18 +450,15 @@ pub fn per_setting_table(results: &[Results], baseline: Option<&str>) -> String 
         md.push_str("\n|---|");
         md.push_str(&"---|".repeat(shifts.len()));
         md.push('\n');
-        let mean = |r: &Results, s: Shift| -> Option<Mean> {
-            r.per_shift
-                .iter()
-                .find(|(t, _)| *t == s)
-                .map(|(_, m)| m.clone())
-        };
+        fn mean(r: &Results, s: Shift) -> Option<&Mean> {
+            r.per_shift.iter().find(|(t, _)| *t == s).map(|(_, m)| m)
+        }
         let base = baseline.and_then(|b| rows.iter().find(|r| r.name == b));
         for r in &rows {
             md.push_str(&format!("| {} |", r.name));
             for &s in &shifts {
                 let b = base.filter(|b| b.name != r.name).and_then(|b| mean(b, s));
-                let text = versus(mean(r, s).as_ref(), b.as_ref(), true, &mut unresolved);
+                let text = versus(mean(r, s), b, true, &mut unresolved);
                 md.push_str(&format!(" {text} |"));
             }
             md.push('\n');
@@ -648,10 +647,13 @@ mod tests {
         // Per setting: `none` and texture as columns, means with intervals and deltas.
         let p = per_setting_table(&[whole.clone(), best.clone()], Some("m"));
         assert!(p.contains("| MetaWorld | none | texture |"), "{p}");
-        let cell = |m: &Mean| mean_text(m);
         let (m_none, m_tex) = (&whole.per_shift[0].1, &whole.per_shift[1].1);
         assert!(
-            p.contains(&format!("| m | {} | {} |", cell(m_none), cell(m_tex))),
+            p.contains(&format!(
+                "| m | {} | {} |",
+                mean_text(m_none),
+                mean_text(m_tex)
+            )),
             "{p}"
         );
         assert!(
