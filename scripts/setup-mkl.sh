@@ -71,4 +71,6 @@ done
 # whatever symlinks the linker expects).
 complete || { log "error: the wheels lack one of ${needed[*]}"; exit 1; }
 echo "$stamp_text" >"$prefix/.storm-setup"
+# The unpacked prefix is all the build reads; the wheels (~300 MB) are only disk from here on.
+rm -rf "$wheels"
 log "done: $(du -sh "$prefix/lib" | cut -f1) in $prefix/lib"
