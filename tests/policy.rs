@@ -315,6 +315,139 @@ fn resumed_training_continues_exactly() {
 }
 
 #[test]
+fn held_out_demonstrations_are_validated_and_never_trained_on() {
+    let root = tmp_dir("policy-val");
+    let m = module().to_str().unwrap().to_string();
+    let demos = root.join("demos");
+    let collect = |n: &str| {
+        run(&[
+            "collect",
+            "--tasks",
+            "drawer-open-v3",
+            "--episodes",
+            n,
+            "--size",
+            "112",
+            "--out",
+            demos.to_str().unwrap(),
+        ])
+    };
+    // The run on two episodes, then the same folder grown by a third (collect resumes: the
+    // first two stay as they were) and trained holding that one out.
+    collect("2");
+    let common = ["--module", &m, "--steps", "6"];
+    let two = root.join("two");
+    train_policy(&two, &demos, &common);
+    collect("3");
+    let cfg = root.join("policy-val.toml");
+    let text = std::fs::read_to_string(cpu_config()).unwrap();
+    std::fs::write(&cfg, text.replace("[run]\n", "[run]\nvalidate_every = 4\n")).unwrap();
+    let held = |out: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "--threads",
+            "1",
+            "train-policy",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--demos",
+            demos.to_str().unwrap(),
+            "--val-episodes",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ];
+        a.extend_from_slice(&common);
+        a.extend_from_slice(extra);
+        run(&a)
+    };
+    let three = root.join("three");
+    let out = held(&three, &[]);
+    assert!(
+        out.contains("on 2 episodes") && out.contains("held out 1 episodes"),
+        "{out}"
+    );
+    let (lt, l3) = (
+        read_jsonl(&two.join("metrics.jsonl")),
+        read_jsonl(&three.join("metrics.jsonl")),
+    );
+    // Training lines are those of the run that never saw the third episode, bit for bit: the
+    // held-out windows reach neither a batch nor the normalisers.
+    let train3: Vec<_> = l3
+        .iter()
+        .filter(|l| l.get("policy_loss").is_some())
+        .collect();
+    assert_eq!((lt.len(), train3.len()), (6, 6));
+    for (x, y) in lt.iter().zip(&train3) {
+        for k in ["policy_loss", "refine_loss", "grad_norm", "l_rec"] {
+            assert_eq!(x[k], y[k], "step {}: {k}", x["step"]);
+        }
+    }
+    // Validation at validate_every and at the end, on the third episode's windows only.
+    let val: Vec<_> = l3
+        .iter()
+        .filter(|l| l.get("val_policy_loss").is_some())
+        .collect();
+    let steps: Vec<u64> = val.iter().map(|l| l["step"].as_u64().unwrap()).collect();
+    assert_eq!(steps, vec![4, 6]);
+    let eps: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(demos.join("meta/episodes.json")).unwrap())
+            .unwrap();
+    assert_eq!(val[0]["val_windows"], eps[2]["length"]);
+    for v in &val {
+        for k in [
+            "val_policy_loss",
+            "val_action_mse",
+            "val_refine_loss",
+            "val_l_rec",
+        ] {
+            let x = v[k].as_f64().unwrap_or(f64::NAN);
+            assert!(x.is_finite(), "{k} = {}", v[k]);
+        }
+        assert!(v["val_action_mse"].as_f64().unwrap() > 0.0);
+    }
+    assert_ne!(val[0]["val_policy_loss"], val[1]["val_policy_loss"]);
+    // A run stopped at step 3 and resumed validates as the uninterrupted one.
+    let resumed = root.join("resumed");
+    held(&resumed, &["--stop-at", "3"]);
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--out",
+        resumed.to_str().unwrap(),
+        "--resume",
+        "--quiet",
+    ]);
+    assert!(ok, "{err}");
+    let lr = read_jsonl(&resumed.join("metrics.jsonl"));
+    let val_r: Vec<_> = lr
+        .iter()
+        .filter(|l| l.get("val_policy_loss").is_some())
+        .collect();
+    assert_eq!(val_r, val);
+    // Holding out every episode of a task is refused, naming the folder and the task.
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--config",
+        cpu_config().to_str().unwrap(),
+        "--demos",
+        demos.to_str().unwrap(),
+        "--module",
+        &m,
+        "--val-episodes",
+        "3",
+        "--out",
+        root.join("none-left").to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(
+        !ok && err.contains(demos.to_str().unwrap())
+            && err.contains("val_episodes = 3")
+            && err.contains("task drawer-open-v3 (3 episode(s))"),
+        "{err}"
+    );
+}
+
+#[test]
 fn bad_inputs_are_refused_with_the_file_and_field() {
     let root = tmp_dir("policy-bad");
     std::env::set_current_dir(repo()).unwrap();

@@ -31,6 +31,11 @@ pub struct Args {
     /// Run folder: config, metrics.jsonl, checkpoints, and the exported policy.
     #[arg(long)]
     pub out: PathBuf,
+    /// Hold out the last N demonstrations of each task for validation (overrides
+    /// val_episodes); their losses go to metrics.jsonl every run.validate_every steps and at
+    /// the end.
+    #[arg(long, value_name = "N")]
+    pub val_episodes: Option<usize>,
     /// Total training steps (overrides optim.steps).
     #[arg(long)]
     pub steps: Option<u64>,
@@ -90,11 +95,19 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         if let Some(m) = &args.module {
             c.module = Some(absolute(m));
         }
+        if let Some(n) = args.val_episodes {
+            c.val_episodes = n;
+        }
         c
     };
-    if args.resume && (args.visual.is_some() || args.module.is_some() || args.demos.is_some()) {
+    if args.resume
+        && (args.visual.is_some()
+            || args.module.is_some()
+            || args.demos.is_some()
+            || args.val_episodes.is_some())
+    {
         bail!(
-            "--resume continues the run as configured in {}: drop --visual, --module and --demos",
+            "--resume continues the run as configured in {}: drop --visual, --module, --demos and --val-episodes",
             run_dir.config_path().display()
         );
     }
@@ -148,14 +161,25 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         "train-policy ({}): {} steps on {} episodes ({} windows), run in {}",
         cfg.policy.visual,
         s.steps,
-        demos.episodes.len(),
-        demos.index.len(),
+        trainer.split.train_episodes().count(),
+        trainer.split.train.len(),
         args.out.display()
     );
     if let (Some(a), Some(b)) = (s.first, s.last) {
         println!("  policy loss {:.4} → {:.4}", a.policy_loss, b.policy_loss);
         if let (Some(x), Some(y)) = (a.refine_loss, b.refine_loss) {
             println!("  slot refinement loss {x:.4} → {y:.4}");
+        }
+    }
+    if let Some(v) = s.val {
+        let held = trainer.split.held_out.iter().filter(|&&h| h).count();
+        print!(
+            "  held out {held} episodes ({} windows): policy loss {:.4}, action MSE {:.4}",
+            v.windows, v.policy_loss, v.action_mse
+        );
+        match v.refine_loss {
+            Some(r) => println!(", slot refinement loss {r:.4}"),
+            None => println!(),
         }
     }
     println!("  policy: {}", args.out.join("policy.json").display());

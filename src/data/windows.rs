@@ -70,6 +70,11 @@ impl WindowIndex {
         self.starts[e]
     }
 
+    /// The flat indices of episode `e`'s windows (one per step), which are also its frames'.
+    pub fn episode_windows(&self, e: usize) -> std::ops::Range<usize> {
+        self.starts[e]..self.starts[e] + self.lengths[e]
+    }
+
     /// Window `i` (`i < len()`).
     pub fn get(&self, i: usize) -> Window {
         assert!(i < self.total, "window {i} of {}", self.total);
@@ -101,6 +106,33 @@ impl WindowIndex {
     }
 }
 
+/// Episodes held out for validation, as a flag per episode: of each task, the last `per_task`
+/// in the dataset's order (`storm collect` writes a task's episodes in seed order, so these are
+/// its last seeds). Holding out per task keeps a multi-task run's validation covering every
+/// task. Refused when a task would keep no training episode; the error names it.
+pub fn held_out_episodes(tasks: &[&str], per_task: usize) -> Result<Vec<bool>, String> {
+    let mut held = vec![false; tasks.len()];
+    let mut seen: Vec<&str> = Vec::new();
+    for &t in tasks {
+        if !seen.contains(&t) {
+            seen.push(t);
+        }
+    }
+    for task in seen {
+        let eps: Vec<usize> = (0..tasks.len()).filter(|&e| tasks[e] == task).collect();
+        if per_task >= eps.len() {
+            return Err(format!(
+                "holding out {per_task} episode(s) per task leaves task {task} ({} episode(s)) none to train on",
+                eps.len()
+            ));
+        }
+        for &e in &eps[eps.len() - per_task..] {
+            held[e] = true;
+        }
+    }
+    Ok(held)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -109,6 +141,25 @@ mod tests {
         history: 4,
         chunk: 10,
     };
+
+    #[test]
+    fn the_last_episodes_of_each_task_are_held_out() {
+        let tasks = ["a", "a", "b", "a", "b", "b"];
+        assert_eq!(held_out_episodes(&tasks, 0).unwrap(), vec![false; 6]);
+        assert_eq!(
+            held_out_episodes(&tasks, 1).unwrap(),
+            vec![false, false, false, true, false, true]
+        );
+        assert_eq!(
+            held_out_episodes(&tasks, 2).unwrap(),
+            vec![false, true, false, true, true, true]
+        );
+        let e = held_out_episodes(&tasks, 3).unwrap_err();
+        assert!(e.contains("task a (3 episode(s))"), "{e}");
+        let ix = WindowIndex::new(&[12, 5], SPEC);
+        assert_eq!(ix.episode_windows(0), 0..12);
+        assert_eq!(ix.episode_windows(1), 12..17);
+    }
 
     #[test]
     fn first_step_pads_the_history_with_the_first_frame() {

@@ -284,6 +284,21 @@ impl PolicyNet {
         self.head.loss(&act, actions, pad)
     }
 
+    /// Without dropout, the loss and the predicted chunk of one forward (validation).
+    pub fn evaluate(
+        &self,
+        x: &PolicyInput,
+        actions: &Tensor,
+        pad: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let act = self.forward(x, None)?;
+        let loss = self.head.loss(&act, actions, pad)?;
+        let pred = self
+            .head
+            .predict(&act, self.cfg.chunk, self.widths.action_dim)?;
+        Ok((loss, pred))
+    }
+
     /// Normalised chunk `(B, H, A)`, without dropout.
     pub fn predict(&self, x: &PolicyInput) -> Result<Tensor> {
         let act = self.forward(x, None)?;

@@ -72,6 +72,11 @@ pub struct PolicyTrainConfig {
     /// The demonstration folder (`--demos`; recorded so `--resume` needs no arguments).
     #[serde(default)]
     pub demos: Option<PathBuf>,
+    /// Demonstrations held out for validation, per task: the last this many of each task in
+    /// the folder (`--val-episodes`). Validated every `run.validate_every` steps and at the
+    /// end; 0 (default) trains on every episode.
+    #[serde(default)]
+    pub val_episodes: usize,
     /// The stage-1 run the slot module comes from (`--module`).
     #[serde(default)]
     pub module: Option<PathBuf>,
@@ -436,6 +441,73 @@ pub struct Trainer {
     pub module_opt: Option<AdamW>,
     pub models_cfg: ModelsConfig,
     pub device: Device,
+    pub split: Split,
+}
+
+/// The windows a run trains on and the ones it holds out
+/// ([`PolicyTrainConfig::val_episodes`]), as flat indices into the demos' [`WindowIndex`].
+#[derive(Debug, Clone)]
+pub struct Split {
+    pub train: Vec<usize>,
+    pub val: Vec<usize>,
+    /// Per episode: held out.
+    pub held_out: Vec<bool>,
+}
+
+impl Split {
+    pub fn new(demos: &Demos, per_task: usize) -> Result<Self> {
+        let tasks: Vec<&str> = demos.episodes.iter().map(|e| e.0.as_str()).collect();
+        let held_out =
+            crate::data::windows::held_out_episodes(&tasks, per_task).map_err(|m| Error::File {
+                path: demos.root.clone(),
+                message: format!("val_episodes = {per_task}: {m}"),
+            })?;
+        let (mut train, mut val) = (Vec::new(), Vec::new());
+        for (e, &h) in held_out.iter().enumerate() {
+            let w = demos.index.episode_windows(e);
+            if h {
+                val.extend(w)
+            } else {
+                train.extend(w)
+            }
+        }
+        Ok(Self {
+            train,
+            val,
+            held_out,
+        })
+    }
+
+    /// Episodes trained on.
+    pub fn train_episodes(&self) -> impl Iterator<Item = usize> + '_ {
+        (0..self.held_out.len()).filter(|&e| !self.held_out[e])
+    }
+}
+
+/// Losses on the held-out windows, pooled over them: the policy's loss without dropout (per
+/// valid step, as in training) and the mean squared error of its predicted chunk against the
+/// demonstrated one (normalised units, valid steps); for models that refine their module, its
+/// loss on the held-out frames.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct PolicyValidation {
+    pub windows: usize,
+    pub policy_loss: f64,
+    pub action_mse: f64,
+    pub refine_loss: Option<f64>,
+    pub l_rec: Option<f64>,
+}
+
+impl PolicyValidation {
+    /// Its metrics.jsonl line.
+    pub fn json(&self, step: u64) -> serde_json::Value {
+        let mut j = serde_json::json!({"step": step, "val_windows": self.windows,
+            "val_policy_loss": self.policy_loss, "val_action_mse": self.action_mse});
+        if let (Some(r), Some(l)) = (self.refine_loss, self.l_rec) {
+            j["val_refine_loss"] = r.into();
+            j["val_l_rec"] = l.into();
+        }
+        j
+    }
 }
 
 /// A batch of windows.
@@ -525,13 +597,23 @@ impl Trainer {
             action_dim,
         };
         let net = PolicyNet::new(&cfg.policy, widths, pvb.pp("net"))?;
+        // Normalisers fitted on the training episodes only: held-out ones stay unseen.
+        let split = Split::new(demos, cfg.val_episodes)?;
+        let trained_rows = |rows: &'_ [Vec<f32>]| -> Vec<Vec<f32>> {
+            split
+                .train_episodes()
+                .flat_map(|e| rows[demos.index.episode_windows(e)].iter().cloned())
+                .collect()
+        };
         let action_norm = Normalizer::new(
             cfg.policy.action_norm,
-            Stats::of(demos.actions.iter().map(Vec::as_slice)).expect("episodes are not empty"),
+            Stats::of(trained_rows(&demos.actions).iter().map(Vec::as_slice))
+                .expect("episodes are not empty"),
         );
         let proprio_norm = Normalizer::new(
             cfg.policy.proprio_norm,
-            Stats::of(demos.proprio.iter().map(Vec::as_slice)).expect("episodes are not empty"),
+            Stats::of(trained_rows(&demos.proprio).iter().map(Vec::as_slice))
+                .expect("episodes are not empty"),
         );
         // Text: every instruction's embedding and every noun's.
         let mut task_emb = HashMap::new();
@@ -576,6 +658,7 @@ impl Trainer {
             module_opt,
             models_cfg: models_cfg.clone(),
             device: device.clone(),
+            split,
         };
         t.fixed_tokens = t.precompute_tokens(demos)?;
         Ok(t)
@@ -874,6 +957,48 @@ impl Trainer {
         Ok(stats)
     }
 
+    /// Losses on the held-out windows ([`Split::val`]) at `step`, or `None` without any. The
+    /// slot noise comes from a stream of its own, so a validation is a function of the weights
+    /// and the step alone (a resumed run validates as the uninterrupted one).
+    pub fn validate(&self, demos: &Demos, step: u64) -> Result<Option<PolicyValidation>> {
+        if self.split.val.is_empty() {
+            return Ok(None);
+        }
+        let mut noise = Rng::stream(self.cfg.run.seed, "validation-noise");
+        let (mut loss_sum, mut se_sum, mut steps, mut values) = (0.0, 0.0, 0.0, 0.0);
+        let (mut refine_sum, mut rec_sum, mut refined) = (0.0, 0.0, false);
+        for idx in self.split.val.chunks(self.cfg.optim.batch_size) {
+            let batch = self.batch(demos, idx)?;
+            let (input, refine) = self.inputs(demos, &batch, step, &mut noise)?;
+            let (loss, pred) = self.net.evaluate(&input, &batch.actions, &batch.pad)?;
+            let valid = (1.0 - &batch.pad)?;
+            let n = scalar(&valid.sum_all()?)?;
+            let a = batch.actions.dim(2)? as f64;
+            let se = (pred.to_dtype(DType::F32)? - &batch.actions)?
+                .sqr()?
+                .sum(2)?;
+            se_sum += scalar(&(se * &valid)?.sum_all()?)?;
+            loss_sum += scalar(&loss)? * n;
+            steps += n;
+            values += n * a;
+            if let Some(r) = refine {
+                // The refinement's loss is a mean over its batch's frames: weight by them.
+                let b = idx.len() as f64;
+                refine_sum += scalar(&r.total)? * b;
+                rec_sum += scalar(&r.l_rec)? * b;
+                refined = true;
+            }
+        }
+        let w = self.split.val.len();
+        Ok(Some(PolicyValidation {
+            windows: w,
+            policy_loss: loss_sum / steps.max(1.0),
+            action_mse: se_sum / values.max(1.0),
+            refine_loss: refined.then(|| refine_sum / w as f64),
+            l_rec: refined.then(|| rec_sum / w as f64),
+        }))
+    }
+
     /// The trained models with their optimisers, as checkpoints name them: the policy, and the
     /// module when it trains.
     pub fn trained(&mut self) -> Vec<Trained<'_>> {
@@ -1028,6 +1153,8 @@ pub struct PolicyRunSummary {
     pub first: Option<PolicyStepStats>,
     pub last: Option<PolicyStepStats>,
     pub steps: u64,
+    /// The last validation of this invocation, when there are held-out episodes.
+    pub val: Option<PolicyValidation>,
 }
 
 /// Train on `demos`, writing everything under `run`, and export the policy there.
@@ -1070,13 +1197,22 @@ pub fn train(
     let checkpoint = |state: &PolicyTrainState, t: &mut Trainer| -> Result<()> {
         save(run, state.step, &t.trained(), state)
     };
-    let (mut first, mut last) = (None, None);
+    let (mut first, mut last, mut val) = (None, None, None);
     let t0 = Instant::now();
     let start = state.step;
     while state.step < end {
-        let idx = state
+        // The cursor walks the training windows (all of them without held-out episodes, so
+        // such runs draw the batches they always did).
+        let idx: Vec<usize> = state
             .cursor
-            .next_batch(demos.index.len(), cfg.optim.batch_size, cfg.run.seed);
+            .next_batch(
+                trainer.split.train.len(),
+                cfg.optim.batch_size,
+                cfg.run.seed,
+            )
+            .into_iter()
+            .map(|i| trainer.split.train[i])
+            .collect();
         let lr = warmup_cosine(&cfg.optim.schedule, state.step, total);
         let stats = trainer.step(
             demos,
@@ -1121,6 +1257,18 @@ pub fn train(
             None => format!("train-policy loss {:.4}", stats.policy_loss),
         });
         bar.inc(1);
+        // Before the checkpoint: a run resumed from it never lacks this step's validation.
+        let every = cfg.run.validate_every;
+        if (every > 0 && state.step % every == 0) || state.step == total {
+            if let Some(v) = trainer.validate(demos, state.step)? {
+                log.write(&v.json(state.step))?;
+                if rec.is_enabled() {
+                    rec.scalar("val/policy", state.step, v.policy_loss)?;
+                    rec.scalar("val/action_mse", state.step, v.action_mse)?;
+                }
+                val = Some(v);
+            }
+        }
         if state.step % cfg.run.checkpoint_every == 0 {
             checkpoint(&state, trainer)?;
             record_masks(&rec, trainer, demos, state.step)?;
@@ -1137,6 +1285,7 @@ pub fn train(
         first,
         last,
         steps: state.step,
+        val,
     })
 }
 
