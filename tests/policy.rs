@@ -448,6 +448,78 @@ fn held_out_demonstrations_are_validated_and_never_trained_on() {
 }
 
 #[test]
+fn dinov2_ft_fine_tunes_dinov2_with_the_policy_resumes_exactly_and_plays_with_its_weights() {
+    let root = tmp_dir("policy-dinov2-ft");
+    let (a, b) = (root.join("a"), root.join("b"));
+    let common = ["--visual", "dinov2-ft", "--steps", "6"];
+    train_policy(&a, demos_few(), &common);
+    let mut first = common.to_vec();
+    first.extend(["--stop-at", "3"]);
+    train_policy(&b, demos_few(), &first);
+    let (ok, _, err) = storm(&[
+        "train-policy",
+        "--out",
+        b.to_str().unwrap(),
+        "--resume",
+        "--quiet",
+    ]);
+    assert!(ok, "{err}");
+    let (la, lb) = (
+        read_jsonl(&a.join("metrics.jsonl")),
+        read_jsonl(&b.join("metrics.jsonl")),
+    );
+    assert_eq!((la.len(), lb.len()), (6, 6));
+    for (x, y) in la.iter().zip(&lb) {
+        for k in [
+            "policy_loss",
+            "grad_norm",
+            "backbone_grad_norm",
+            "backbone_lr",
+        ] {
+            assert_eq!(x[k], y[k], "step {}: {k}", x["step"]);
+        }
+        // The policy's gradient reaches DINOv2, at the visual model's rate.
+        let g = x["backbone_grad_norm"].as_f64().unwrap();
+        assert!(g.is_finite() && g > 0.0, "{x}");
+    }
+    // The exported DINOv2: every tensor of the source checkpoint, moved by training, and
+    // bit for bit the same after a resume.
+    let load = |p: &Path| candle_core::safetensors::load(p, &Device::Cpu).unwrap();
+    let ft = load(&a.join("dinov2-ft/model.safetensors"));
+    let ft_b = load(&b.join("dinov2-ft/model.safetensors"));
+    let src = load(&repo().join("tests/fixtures/dinov2-tiny/model.safetensors"));
+    let mut moved = 0;
+    for (k, t) in &src {
+        if k == "embeddings.mask_token" {
+            continue;
+        }
+        let f = ft
+            .get(k)
+            .unwrap_or_else(|| panic!("{k} missing from the fine-tuned DINOv2"));
+        common::assert_close(f, &ft_b[k], 0.0, k);
+        if common::max_abs_diff(f, &t.to_dtype(DType::F32).unwrap()) > 0.0 {
+            moved += 1;
+        }
+    }
+    assert!(
+        moved > src.len() / 2,
+        "{moved} of {} tensors moved",
+        src.len()
+    );
+    assert!(a.join("dinov2-ft/config.json").is_file());
+    // The policy names the fine-tuned DINOv2 as its own, and plays with it.
+    let info: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("policy.json")).unwrap()).unwrap();
+    let dinov2 = info["models"]["dinov2"].as_str().unwrap();
+    assert!(dinov2.ends_with("dinov2-ft"), "{dinov2}");
+    let s = rollout(&a, 2, 100_000, "112");
+    assert_eq!(
+        (s["episodes"].as_u64(), s["policy"].as_str()),
+        (Some(2), Some("dinov2-ft"))
+    );
+}
+
+#[test]
 fn bad_inputs_are_refused_with_the_file_and_field() {
     let root = tmp_dir("policy-bad");
     std::env::set_current_dir(repo()).unwrap();

@@ -25,7 +25,7 @@ pub struct Args {
     #[arg(long)]
     pub module: Option<PathBuf>,
     /// Visual model, overriding policy.visual: storm, storm-frozen, slots-scratch, dinosaur,
-    /// dinov2, state, none. Everything else of the policy stays as the config says.
+    /// dinov2, dinov2-ft, state, none. Everything else of the policy stays as the config says.
     #[arg(long)]
     pub visual: Option<VisualKind>,
     /// Run folder: config, metrics.jsonl, checkpoints, and the exported policy.

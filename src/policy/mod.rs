@@ -9,7 +9,7 @@
 //! |---|---|
 //! | [`fixed`] | the scripted expert, zero and random policies |
 //! | [`net`] | [`net::PolicyConfig`] and the transformer-decoder policy ([`net::PolicyNet`]) |
-//! | [`visual`] | the visual models (storm, storm-frozen, slots-scratch, dinosaur, dinov2, state, none) |
+//! | [`visual`] | the visual models (storm, storm-frozen, slots-scratch, dinosaur, dinov2, dinov2-ft, state, none) |
 //! | [`mask_encoding`] | center / bbox / mask / none codes of each slot's mask |
 //! | [`head`], [`gmm`] | the action head: MSE or robomimic's GMM |
 //! | [`normalize`] | action and proprioception normalisation from demo statistics |

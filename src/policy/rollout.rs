@@ -205,7 +205,7 @@ impl LearnedPolicy {
                     .models
                     .dinov2_features(&[img], &self.device)
                     .map_err(|e| PolicyError::Usage(e.to_string()))?;
-                if vk == VisualKind::Dinov2 {
+                if vk.pools_patches() {
                     let t = pooled_patches(&feats, self.models.grid, self.info.policy.dinov2_grid)?;
                     (Some(t), None)
                 } else {

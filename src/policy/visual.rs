@@ -8,6 +8,7 @@
 //! | `dinosaur` | same, from a module pretrained without nouns, `l_sem`, `l_pen` | as `storm` |
 //! | `slots-scratch` | same, from a fresh module | policy and module together: the policy loss reaches the slots (Table III "Slots scratch") |
 //! | `dinov2` | frozen patch tokens average-pooled to a `g × g` grid ⊕ the cell centre | policy only |
+//! | `dinov2-ft` | the same tokens from a DINOv2 fine-tuned with the policy (Table II "DINOv2 ft.") | policy and DINOv2 together, DINOv2 at `refine.lr` |
 //! | `state` | MetaWorld's privileged object state: 2 object poses + the goal, 7 values each | policy only |
 //! | `none` | nothing: proprioception and task only (the blind floor) | policy only |
 
@@ -23,6 +24,7 @@ pub enum VisualKind {
     SlotsScratch,
     Dinosaur,
     Dinov2,
+    Dinov2Ft,
     State,
     None,
 }
@@ -33,6 +35,7 @@ pub const VISUAL_KINDS: &[&str] = &[
     "slots-scratch",
     "dinosaur",
     "dinov2",
+    "dinov2-ft",
     "state",
     "none",
 ];
@@ -78,7 +81,16 @@ impl VisualKind {
     }
     /// Needs DINOv2 features of the frames.
     pub fn needs_features(self) -> bool {
-        self.uses_slots() || self == Self::Dinov2
+        self.uses_slots() || self.pools_patches()
+    }
+    /// Tokens are DINOv2's patch tokens pooled to a grid ([`pooled_patches`]).
+    pub fn pools_patches(self) -> bool {
+        matches!(self, Self::Dinov2 | Self::Dinov2Ft)
+    }
+    /// DINOv2 itself trains in stage 2: its features are computed from the frames at every
+    /// step, never cached.
+    pub fn trains_backbone(self) -> bool {
+        self == Self::Dinov2Ft
     }
 }
 

@@ -19,6 +19,9 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
+use crate::backbones::dinov2::Dinov2;
+use crate::backbones::preprocess::Preprocess;
+use crate::backbones::{Backbone, Weights};
 use crate::checkpoint::{varmap_tensors, RunDir};
 use crate::data::episodes::EpisodeStore;
 use crate::data::feature_cache::FeatureCache;
@@ -50,9 +53,10 @@ fn err(msg: impl Into<String>) -> Error {
     Error::Invalid(msg.into())
 }
 
-/// `[refine]`: the slot module's optimiser in stage 2 (paper: lr 1e-5, "all other
-/// hyperparameters of the visual module unchanged"): the policy's schedule shape and clipping,
-/// at this peak learning rate.
+/// `[refine]`: the visual model's own optimiser in stage 2: the slot module's refinement
+/// (paper: lr 1e-5, "all other hyperparameters of the visual module unchanged"), or DINOv2's
+/// fine-tuning for `dinov2-ft` (the paper gives no rate for it): the policy's schedule shape
+/// and clipping, at this peak learning rate.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RefineConfig {
@@ -144,6 +148,9 @@ pub struct Demos {
     pub dense_clip: Option<Tensor>,
     /// One frame's image per episode (the first), for recordings.
     pub first_images: Vec<RgbImage>,
+    /// Every frame's image, in frame order, for a visual model that trains DINOv2 (its
+    /// features change at every step, so they are computed from the frames); else empty.
+    pub frames: Vec<RgbImage>,
 }
 
 fn tensor_rows<T: candle_core::WithDType>(
@@ -243,7 +250,10 @@ pub fn load_demos(
     let mut frame_ids = Vec::new();
     let mut images_by_id: HashMap<String, RgbImage> = HashMap::new();
     let mut frame_hw = None;
-    let needs_images = vk.needs_features();
+    // Frozen DINOv2 features are cached; a fine-tuned DINOv2 needs the frames themselves.
+    let needs_images = vk.needs_features() && !vk.trains_backbone();
+    let keep_frames = vk.trains_backbone();
+    let mut frames = Vec::new();
     let mut action_dim = None;
     for (i, entry) in store.entries.iter().enumerate() {
         let path = root.join(&entry.file);
@@ -303,7 +313,7 @@ pub fn load_demos(
         let per = ih * iw * 3;
         for k in 0..t.min(len) {
             let id = format!("{}/{}/{}/{k}", ep.meta.task, ep.meta.slot, ep.meta.seed);
-            if needs_images || k == 0 {
+            if needs_images || keep_frames || k == 0 {
                 let img = RgbImage {
                     width: iw,
                     height: ih,
@@ -311,6 +321,9 @@ pub fn load_demos(
                 };
                 if k == 0 {
                     first_images.push(img.clone());
+                }
+                if keep_frames {
+                    frames.push(img.clone());
                 }
                 if needs_images {
                     images_by_id.insert(id.clone(), img);
@@ -392,6 +405,7 @@ pub fn load_demos(
         features,
         dense_clip,
         first_images,
+        frames,
     })
 }
 
@@ -415,6 +429,8 @@ pub struct PolicyStepStats {
     pub l_pen: Option<f64>,
     pub grad_norm: f64,
     pub refine_grad_norm: Option<f64>,
+    /// `dinov2-ft`: the gradient norm of DINOv2's variables (before clipping).
+    pub backbone_grad_norm: Option<f64>,
 }
 
 /// The models of a run and everything a step needs besides the batch.
@@ -439,6 +455,13 @@ pub struct Trainer {
     pub fixed_tokens: Option<Tensor>,
     pub policy_opt: AdamW,
     pub module_opt: Option<AdamW>,
+    /// `dinov2-ft`: DINOv2 as trainable variables (from the frozen checkpoint), its optimiser,
+    /// its preprocessing, and the checkpoint it started from.
+    pub backbone_map: VarMap,
+    pub backbone: Option<Dinov2>,
+    pub backbone_opt: Option<AdamW>,
+    pub backbone_pre: Option<Preprocess>,
+    pub backbone_source: Option<Weights>,
     pub models_cfg: ModelsConfig,
     pub device: Device,
     pub split: Split,
@@ -585,7 +608,7 @@ impl Trainer {
                 let s = slots_cfg.as_ref().expect("slot module");
                 (s.num_slots, s.slot_dim + cfg.policy.mask_encoding.dim())
             }
-            VisualKind::Dinov2 => (cfg.policy.dinov2_grid.pow(2), models.widths().0 + 2),
+            _ if vk.pools_patches() => (cfg.policy.dinov2_grid.pow(2), models.widths().0 + 2),
             VisualKind::State => (STATE_TOKENS, STATE_TOKEN),
             _ => (0, 0),
         };
@@ -637,6 +660,30 @@ impl Trainer {
         } else {
             None
         };
+        // dinov2-ft: the frozen checkpoint's weights copied into variables, so the policy's
+        // gradient reaches them; their own AdamW at the visual model's rate (`refine.lr`).
+        let backbone_map = VarMap::new();
+        let (backbone, backbone_opt) = if vk.trains_backbone() {
+            let w = &models.dinov2_weights;
+            let dcfg: crate::backbones::dinov2::Dinov2Config = w.config()?;
+            let net = Dinov2::new(
+                &dcfg,
+                models_cfg.pos_interp,
+                candle_nn::VarBuilder::from_varmap(&backbone_map, DType::F32, device),
+            )?;
+            let src =
+                w.var_builder(DType::F32, device, crate::backbones::dinov2::canonical_name)?;
+            for (name, var) in backbone_map.data().lock().expect("varmap lock").iter() {
+                var.set(&src.get(var.shape(), name).map_err(|e| Error::File {
+                    path: w.display_path(),
+                    message: format!("`{name}`: {e}"),
+                })?)?;
+            }
+            let opt = new_adamw(&backbone_map, &cfg.optim)?;
+            (Some(net), Some(opt))
+        } else {
+            (None, None)
+        };
         let mut t = Self {
             cfg: cfg.clone(),
             vk,
@@ -656,6 +703,11 @@ impl Trainer {
             fixed_tokens: None,
             policy_opt,
             module_opt,
+            backbone_map,
+            backbone,
+            backbone_opt,
+            backbone_pre: vk.trains_backbone().then(|| models.dinov2_pre.clone()),
+            backbone_source: vk.trains_backbone().then(|| models.dinov2_weights.clone()),
             models_cfg: models_cfg.clone(),
             device: device.clone(),
             split,
@@ -824,6 +876,22 @@ impl Trainer {
             let v = fixed.index_select(&ids, 0)?;
             let (_, vt, vc) = v.dims3()?;
             Some(v.reshape((b, t, vt, vc))?)
+        } else if let Some(dinov2) = &self.backbone {
+            // dinov2-ft: this step's DINOv2 on the batch's frames, pooled as `dinov2` pools.
+            let views: Vec<(&[u8], usize, usize)> = batch
+                .frames
+                .iter()
+                .map(|&f| {
+                    let im = &demos.frames[f];
+                    (im.data.as_slice(), im.height, im.width)
+                })
+                .collect();
+            let pre = self.backbone_pre.as_ref().expect("dinov2-ft preprocessing");
+            let pixels = pre.apply_batch(&views, &self.device)?;
+            let feats = dinov2.patch_features(&pixels)?;
+            let v = pooled_patches(&feats, self.grid, self.cfg.policy.dinov2_grid)?;
+            let (_, vt, vc) = v.dims3()?;
+            Some(v.reshape((b, t, vt, vc))?)
         } else if let Some(module) = &self.module {
             let feats = demos
                 .features
@@ -953,6 +1021,13 @@ impl Trainer {
             }
             _ => {}
         }
+        // dinov2-ft: DINOv2 learns from the policy's gradient, clipped on its own, at the
+        // visual model's rate.
+        if let Some(bopt) = &mut self.backbone_opt {
+            let blr = lr * self.cfg.refine.lr / self.cfg.optim.schedule.lr.max(f64::MIN_POSITIVE);
+            stats.backbone_grad_norm = Some(clip_grad_norm(&mut g, bopt.vars(), clip)?);
+            bopt.apply(&g, blr)?;
+        }
         self.policy_opt.apply(&g, lr)?;
         Ok(stats)
     }
@@ -1012,6 +1087,13 @@ impl Trainer {
                 name: "module",
                 map: &self.module_map,
                 opt: mo,
+            });
+        }
+        if let Some(bo) = self.backbone_opt.as_mut() {
+            list.push(Trained {
+                name: "backbone",
+                map: &self.backbone_map,
+                opt: bo,
             });
         }
         list
@@ -1078,7 +1160,43 @@ impl Trainer {
                 },
             )?;
         }
-        self.info(demos, models, step)?.write(dir)?;
+        let mut info = self.info(demos, models, step)?;
+        if let Some(src) = &self.backbone_source {
+            // dinov2-ft: the fine-tuned DINOv2 as a checkpoint of its own (the source's
+            // config files, these weights), which the policy then names as its DINOv2.
+            let out = dir.join(FINETUNED_DINOV2);
+            std::fs::create_dir_all(&out).map_err(|e| Error::File {
+                path: out.clone(),
+                message: e.to_string(),
+            })?;
+            for name in ["config.json", "preprocessor_config.json"] {
+                let from = src.dir.join(name);
+                if from.is_file() {
+                    let bytes = std::fs::read(&from).map_err(|e| Error::File {
+                        path: from.clone(),
+                        message: e.to_string(),
+                    })?;
+                    crate::util::fs::atomic_write(&out.join(name), &bytes).map_err(|e| {
+                        Error::File {
+                            path: out.join(name),
+                            message: e.to_string(),
+                        }
+                    })?;
+                }
+            }
+            crate::util::fs::save_safetensors(
+                &out.join("model.safetensors"),
+                &varmap_tensors(&self.backbone_map),
+            )?;
+            let w = Weights::from_path(&out)?;
+            info.fingerprints.dinov2 = w.fingerprint()?;
+            info.models.dinov2 = out
+                .canonicalize()
+                .unwrap_or_else(|_| out.clone())
+                .display()
+                .to_string();
+        }
+        info.write(dir)?;
         Ok(())
     }
 }
@@ -1100,6 +1218,9 @@ fn frame_instructions(demos: &Demos) -> Vec<String> {
 fn scalar(t: &Tensor) -> Result<f64> {
     Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?)
 }
+
+/// The folder of a `dinov2-ft` policy's fine-tuned DINOv2 (Hugging Face layout).
+pub const FINETUNED_DINOV2: &str = "dinov2-ft";
 
 /// A stage-1 module loaded with its weights and description.
 pub type LoadedModule = (StormModule, VarMap, ModuleInfo);
@@ -1236,6 +1357,11 @@ pub fn train(
             "step": state.step, "lr": lr, "policy_loss": stats.policy_loss, "grad_norm": stats.grad_norm,
             "epoch": state.cursor.epoch, "it_per_s": rate,
         });
+        if let Some(n) = stats.backbone_grad_norm {
+            line["backbone_grad_norm"] = n.into();
+            line["backbone_lr"] =
+                (lr * cfg.refine.lr / cfg.optim.schedule.lr.max(f64::MIN_POSITIVE)).into();
+        }
         if let Some(r) = stats.refine_loss {
             line["refine_loss"] = r.into();
             line["l_rec"] = stats.l_rec.into();
