@@ -248,8 +248,11 @@ fn the_imitation_loss_never_reaches_the_slot_module_and_refinement_never_reaches
 }
 
 fn train_policy(out: &Path, demos: &Path, extra: &[&str]) -> String {
+    train_policy_with(&cpu_config(), out, demos, extra)
+}
+
+fn train_policy_with(cfg: &Path, out: &Path, demos: &Path, extra: &[&str]) -> String {
     std::env::set_current_dir(repo()).unwrap();
-    let cfg = cpu_config();
     // One kernel thread: this model's matrices are small, and a second thread mostly waits on
     // the first (measured: twice as fast on the 2-core CI machine).
     let mut a = vec![
@@ -268,17 +271,14 @@ fn train_policy(out: &Path, demos: &Path, extra: &[&str]) -> String {
     run(&a)
 }
 
-#[test]
-fn resumed_training_continues_exactly() {
-    let root = tmp_dir("policy-resume");
-    let m = module().to_str().unwrap().to_string();
+/// `train-policy` with `args` on the few demos into ROOT/a, and into ROOT/b stopped after step 3
+/// then resumed from that checkpoint (`run.checkpoint_every` is 500: the stop writes one).
+fn straight_and_resumed(root: &Path, args: &[&str]) -> (PathBuf, PathBuf) {
     let (a, b) = (root.join("a"), root.join("b"));
-    let common = ["--module", &m, "--steps", "6"];
-    train_policy(&a, demos_few(), &common);
-    let mut first = common.to_vec();
+    train_policy(&a, demos_few(), args);
+    let mut first = args.to_vec();
     first.extend(["--stop-at", "3"]);
     train_policy(&b, demos_few(), &first);
-    // Resume from the step-3 checkpoint (checkpoint_every is 500: the stop writes one).
     let (ok, _, err) = storm(&[
         "train-policy",
         "--out",
@@ -287,6 +287,14 @@ fn resumed_training_continues_exactly() {
         "--quiet",
     ]);
     assert!(ok, "{err}");
+    (a, b)
+}
+
+#[test]
+fn resumed_training_continues_exactly() {
+    let root = tmp_dir("policy-resume");
+    let m = module().to_str().unwrap().to_string();
+    let (a, b) = straight_and_resumed(&root, &["--module", &m, "--steps", "6"]);
     let la = read_jsonl(&a.join("metrics.jsonl"));
     let lb = read_jsonl(&b.join("metrics.jsonl"));
     assert_eq!(la.len(), 6);
@@ -343,23 +351,10 @@ fn held_out_demonstrations_are_validated_and_never_trained_on() {
     let text = std::fs::read_to_string(cpu_config()).unwrap();
     std::fs::write(&cfg, text.replace("[run]\n", "[run]\nvalidate_every = 4\n")).unwrap();
     let held = |out: &Path, extra: &[&str]| {
-        let mut a = vec![
-            "--threads",
-            "1",
-            "train-policy",
-            "--config",
-            cfg.to_str().unwrap(),
-            "--demos",
-            demos.to_str().unwrap(),
-            "--val-episodes",
-            "1",
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-        ];
+        let mut a = vec!["--val-episodes", "1"];
         a.extend_from_slice(&common);
         a.extend_from_slice(extra);
-        run(&a)
+        train_policy_with(&cfg, out, &demos, &a)
     };
     let three = root.join("three");
     let out = held(&three, &[]);
@@ -450,20 +445,7 @@ fn held_out_demonstrations_are_validated_and_never_trained_on() {
 #[test]
 fn dinov2_ft_fine_tunes_dinov2_with_the_policy_resumes_exactly_and_plays_with_its_weights() {
     let root = tmp_dir("policy-dinov2-ft");
-    let (a, b) = (root.join("a"), root.join("b"));
-    let common = ["--visual", "dinov2-ft", "--steps", "6"];
-    train_policy(&a, demos_few(), &common);
-    let mut first = common.to_vec();
-    first.extend(["--stop-at", "3"]);
-    train_policy(&b, demos_few(), &first);
-    let (ok, _, err) = storm(&[
-        "train-policy",
-        "--out",
-        b.to_str().unwrap(),
-        "--resume",
-        "--quiet",
-    ]);
-    assert!(ok, "{err}");
+    let (a, b) = straight_and_resumed(&root, &["--visual", "dinov2-ft", "--steps", "6"]);
     let (la, lb) = (
         read_jsonl(&a.join("metrics.jsonl")),
         read_jsonl(&b.join("metrics.jsonl")),

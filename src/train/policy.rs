@@ -102,6 +102,12 @@ pub struct PolicyTrainConfig {
 }
 
 impl PolicyTrainConfig {
+    /// The visual model's learning rate when the policy's is `lr`: the policy's schedule,
+    /// scaled to peak at `refine.lr`.
+    pub fn visual_lr(&self, lr: f64) -> f64 {
+        lr * self.refine.lr / self.optim.schedule.lr.max(f64::MIN_POSITIVE)
+    }
+
     pub fn validate(&self) -> Result<()> {
         self.policy.validate().map_err(err)?;
         self.optim.validate("optim")?;
@@ -1009,8 +1015,7 @@ impl Trainer {
         match (&mut self.module_opt, r) {
             // Detached: the module learns from its own loss only, at the refinement rate.
             (Some(mopt), Some(mut rg)) => {
-                let rlr =
-                    lr * self.cfg.refine.lr / self.cfg.optim.schedule.lr.max(f64::MIN_POSITIVE);
+                let rlr = self.cfg.visual_lr(lr);
                 stats.refine_grad_norm = Some(clip_grad_norm(&mut rg, mopt.vars(), clip)?);
                 mopt.apply(&rg, rlr)?;
             }
@@ -1024,7 +1029,7 @@ impl Trainer {
         // dinov2-ft: DINOv2 learns from the policy's gradient, clipped on its own, at the
         // visual model's rate.
         if let Some(bopt) = &mut self.backbone_opt {
-            let blr = lr * self.cfg.refine.lr / self.cfg.optim.schedule.lr.max(f64::MIN_POSITIVE);
+            let blr = self.cfg.visual_lr(lr);
             stats.backbone_grad_norm = Some(clip_grad_norm(&mut g, bopt.vars(), clip)?);
             bopt.apply(&g, blr)?;
         }
@@ -1165,23 +1170,19 @@ impl Trainer {
             // dinov2-ft: the fine-tuned DINOv2 as a checkpoint of its own (the source's
             // config files, these weights), which the policy then names as its DINOv2.
             let out = dir.join(FINETUNED_DINOV2);
-            std::fs::create_dir_all(&out).map_err(|e| Error::File {
-                path: out.clone(),
-                message: e.to_string(),
-            })?;
+            let io = |path: &Path| {
+                let path = path.to_path_buf();
+                move |e: std::io::Error| Error::File {
+                    path,
+                    message: e.to_string(),
+                }
+            };
+            std::fs::create_dir_all(&out).map_err(io(&out))?;
             for name in ["config.json", "preprocessor_config.json"] {
-                let from = src.dir.join(name);
+                let (from, to) = (src.dir.join(name), out.join(name));
                 if from.is_file() {
-                    let bytes = std::fs::read(&from).map_err(|e| Error::File {
-                        path: from.clone(),
-                        message: e.to_string(),
-                    })?;
-                    crate::util::fs::atomic_write(&out.join(name), &bytes).map_err(|e| {
-                        Error::File {
-                            path: out.join(name),
-                            message: e.to_string(),
-                        }
-                    })?;
+                    let bytes = std::fs::read(&from).map_err(io(&from))?;
+                    crate::util::fs::atomic_write(&to, &bytes).map_err(io(&to))?;
                 }
             }
             crate::util::fs::save_safetensors(
@@ -1359,8 +1360,7 @@ pub fn train(
         });
         if let Some(n) = stats.backbone_grad_norm {
             line["backbone_grad_norm"] = n.into();
-            line["backbone_lr"] =
-                (lr * cfg.refine.lr / cfg.optim.schedule.lr.max(f64::MIN_POSITIVE)).into();
+            line["backbone_lr"] = cfg.visual_lr(lr).into();
         }
         if let Some(r) = stats.refine_loss {
             line["refine_loss"] = r.into();
@@ -1368,8 +1368,7 @@ pub fn train(
             line["l_sem"] = stats.l_sem.into();
             line["l_pen"] = stats.l_pen.into();
             line["refine_grad_norm"] = stats.refine_grad_norm.into();
-            line["refine_lr"] =
-                (lr * cfg.refine.lr / cfg.optim.schedule.lr.max(f64::MIN_POSITIVE)).into();
+            line["refine_lr"] = cfg.visual_lr(lr).into();
         }
         log.write(&line)?;
         if rec.is_enabled() {
