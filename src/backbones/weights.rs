@@ -128,6 +128,19 @@ impl Weights {
         device: &Device,
         rename: impl Fn(&str) -> String,
     ) -> Result<VarBuilder<'static>, LoadError> {
+        Ok(VarBuilder::from_tensors(
+            self.tensors(device, rename)?,
+            dtype,
+            device,
+        ))
+    }
+
+    /// Every tensor of every shard, as stored, keyed by `rename` of its name.
+    pub fn tensors(
+        &self,
+        device: &Device,
+        rename: impl Fn(&str) -> String,
+    ) -> Result<HashMap<String, Tensor>, LoadError> {
         let mut all: HashMap<String, Tensor> = HashMap::new();
         for file in &self.files {
             let bytes = std::fs::read(file).map_err(|e| LoadError::File {
@@ -152,6 +165,6 @@ impl Weights {
                 all.insert(rename(&name), t);
             }
         }
-        Ok(VarBuilder::from_tensors(all, dtype, device))
+        Ok(all)
     }
 }

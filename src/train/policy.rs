@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::backbones::dinov2::Dinov2;
 use crate::backbones::preprocess::Preprocess;
 use crate::backbones::{Backbone, Weights};
-use crate::checkpoint::{varmap_tensors, RunDir};
+use crate::checkpoint::{load_varmap, varmap_tensors, RunDir};
 use crate::data::episodes::EpisodeStore;
 use crate::data::feature_cache::FeatureCache;
 use crate::data::image::RgbImage;
@@ -439,6 +439,15 @@ pub struct PolicyStepStats {
     pub backbone_grad_norm: Option<f64>,
 }
 
+/// `dinov2-ft`'s DINOv2: its variables (initialised from the frozen checkpoint), the model on
+/// them, its optimiser and its preprocessing.
+pub struct FineTunedDinov2 {
+    pub map: VarMap,
+    pub net: Dinov2,
+    pub opt: AdamW,
+    pub pre: Preprocess,
+}
+
 /// The models of a run and everything a step needs besides the batch.
 pub struct Trainer {
     pub cfg: PolicyTrainConfig,
@@ -461,13 +470,7 @@ pub struct Trainer {
     pub fixed_tokens: Option<Tensor>,
     pub policy_opt: AdamW,
     pub module_opt: Option<AdamW>,
-    /// `dinov2-ft`: DINOv2 as trainable variables (from the frozen checkpoint), its optimiser,
-    /// its preprocessing, and the checkpoint it started from.
-    pub backbone_map: VarMap,
-    pub backbone: Option<Dinov2>,
-    pub backbone_opt: Option<AdamW>,
-    pub backbone_pre: Option<Preprocess>,
-    pub backbone_source: Option<Weights>,
+    pub backbone: Option<FineTunedDinov2>,
     pub models_cfg: ModelsConfig,
     pub device: Device,
     pub split: Split,
@@ -510,6 +513,16 @@ impl Split {
     /// Episodes trained on.
     pub fn train_episodes(&self) -> impl Iterator<Item = usize> + '_ {
         (0..self.held_out.len()).filter(|&e| !self.held_out[e])
+    }
+
+    /// The per-step rows (actions, proprioception) of the episodes trained on.
+    pub fn train_rows<'r>(
+        &'r self,
+        rows: &'r [Vec<f32>],
+        index: &'r WindowIndex,
+    ) -> impl Iterator<Item = &'r [f32]> + 'r {
+        self.train_episodes()
+            .flat_map(move |e| rows[index.episode_windows(e)].iter().map(Vec::as_slice))
     }
 }
 
@@ -628,20 +641,14 @@ impl Trainer {
         let net = PolicyNet::new(&cfg.policy, widths, pvb.pp("net"))?;
         // Normalisers fitted on the training episodes only: held-out ones stay unseen.
         let split = Split::new(demos, cfg.val_episodes)?;
-        let trained_rows = |rows: &'_ [Vec<f32>]| -> Vec<Vec<f32>> {
-            split
-                .train_episodes()
-                .flat_map(|e| rows[demos.index.episode_windows(e)].iter().cloned())
-                .collect()
-        };
         let action_norm = Normalizer::new(
             cfg.policy.action_norm,
-            Stats::of(trained_rows(&demos.actions).iter().map(Vec::as_slice))
+            Stats::of(split.train_rows(&demos.actions, &demos.index))
                 .expect("episodes are not empty"),
         );
         let proprio_norm = Normalizer::new(
             cfg.policy.proprio_norm,
-            Stats::of(trained_rows(&demos.proprio).iter().map(Vec::as_slice))
+            Stats::of(split.train_rows(&demos.proprio, &demos.index))
                 .expect("episodes are not empty"),
         );
         // Text: every instruction's embedding and every noun's.
@@ -668,27 +675,25 @@ impl Trainer {
         };
         // dinov2-ft: the frozen checkpoint's weights copied into variables, so the policy's
         // gradient reaches them; their own AdamW at the visual model's rate (`refine.lr`).
-        let backbone_map = VarMap::new();
-        let (backbone, backbone_opt) = if vk.trains_backbone() {
+        let backbone = if vk.trains_backbone() {
             let w = &models.dinov2_weights;
-            let dcfg: crate::backbones::dinov2::Dinov2Config = w.config()?;
+            let map = VarMap::new();
             let net = Dinov2::new(
-                &dcfg,
+                &w.config()?,
                 models_cfg.pos_interp,
-                candle_nn::VarBuilder::from_varmap(&backbone_map, DType::F32, device),
+                candle_nn::VarBuilder::from_varmap(&map, DType::F32, device),
             )?;
-            let src =
-                w.var_builder(DType::F32, device, crate::backbones::dinov2::canonical_name)?;
-            for (name, var) in backbone_map.data().lock().expect("varmap lock").iter() {
-                var.set(&src.get(var.shape(), name).map_err(|e| Error::File {
-                    path: w.display_path(),
-                    message: format!("`{name}`: {e}"),
-                })?)?;
-            }
-            let opt = new_adamw(&backbone_map, &cfg.optim)?;
-            (Some(net), Some(opt))
+            let stored = w.tensors(device, crate::backbones::dinov2::canonical_name)?;
+            load_varmap(&map, &stored, &w.display_path())?;
+            let opt = new_adamw(&map, &cfg.optim)?;
+            Some(FineTunedDinov2 {
+                map,
+                net,
+                opt,
+                pre: models.dinov2_pre.clone(),
+            })
         } else {
-            (None, None)
+            None
         };
         let mut t = Self {
             cfg: cfg.clone(),
@@ -709,11 +714,7 @@ impl Trainer {
             fixed_tokens: None,
             policy_opt,
             module_opt,
-            backbone_map,
             backbone,
-            backbone_opt,
-            backbone_pre: vk.trains_backbone().then(|| models.dinov2_pre.clone()),
-            backbone_source: vk.trains_backbone().then(|| models.dinov2_weights.clone()),
             models_cfg: models_cfg.clone(),
             device: device.clone(),
             split,
@@ -882,7 +883,7 @@ impl Trainer {
             let v = fixed.index_select(&ids, 0)?;
             let (_, vt, vc) = v.dims3()?;
             Some(v.reshape((b, t, vt, vc))?)
-        } else if let Some(dinov2) = &self.backbone {
+        } else if let Some(ft) = &self.backbone {
             // dinov2-ft: this step's DINOv2 on the batch's frames, pooled as `dinov2` pools.
             let views: Vec<(&[u8], usize, usize)> = batch
                 .frames
@@ -892,9 +893,8 @@ impl Trainer {
                     (im.data.as_slice(), im.height, im.width)
                 })
                 .collect();
-            let pre = self.backbone_pre.as_ref().expect("dinov2-ft preprocessing");
-            let pixels = pre.apply_batch(&views, &self.device)?;
-            let feats = dinov2.patch_features(&pixels)?;
+            let pixels = ft.pre.apply_batch(&views, &self.device)?;
+            let feats = ft.net.patch_features(&pixels)?;
             let v = pooled_patches(&feats, self.grid, self.cfg.policy.dinov2_grid)?;
             let (_, vt, vc) = v.dims3()?;
             Some(v.reshape((b, t, vt, vc))?)
@@ -1028,10 +1028,9 @@ impl Trainer {
         }
         // dinov2-ft: DINOv2 learns from the policy's gradient, clipped on its own, at the
         // visual model's rate.
-        if let Some(bopt) = &mut self.backbone_opt {
-            let blr = self.cfg.visual_lr(lr);
-            stats.backbone_grad_norm = Some(clip_grad_norm(&mut g, bopt.vars(), clip)?);
-            bopt.apply(&g, blr)?;
+        if let Some(ft) = &mut self.backbone {
+            stats.backbone_grad_norm = Some(clip_grad_norm(&mut g, ft.opt.vars(), clip)?);
+            ft.opt.apply(&g, self.cfg.visual_lr(lr))?;
         }
         self.policy_opt.apply(&g, lr)?;
         Ok(stats)
@@ -1094,11 +1093,11 @@ impl Trainer {
                 opt: mo,
             });
         }
-        if let Some(bo) = self.backbone_opt.as_mut() {
+        if let Some(ft) = self.backbone.as_mut() {
             list.push(Trained {
                 name: "backbone",
-                map: &self.backbone_map,
-                opt: bo,
+                map: &ft.map,
+                opt: &mut ft.opt,
             });
         }
         list
@@ -1166,7 +1165,8 @@ impl Trainer {
             )?;
         }
         let mut info = self.info(demos, models, step)?;
-        if let Some(src) = &self.backbone_source {
+        if let Some(ft) = &self.backbone {
+            let src = &models.dinov2_weights;
             // dinov2-ft: the fine-tuned DINOv2 as a checkpoint of its own (the source's
             // config files, these weights), which the policy then names as its DINOv2.
             let out = dir.join(FINETUNED_DINOV2);
@@ -1187,7 +1187,7 @@ impl Trainer {
             }
             crate::util::fs::save_safetensors(
                 &out.join("model.safetensors"),
-                &varmap_tensors(&self.backbone_map),
+                &varmap_tensors(&ft.map),
             )?;
             let w = Weights::from_path(&out)?;
             info.fingerprints.dinov2 = w.fingerprint()?;
