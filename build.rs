@@ -3,7 +3,7 @@
 //! pyo3 passes `-L <libdir>` at link time but no rpath, so at run time the dynamic loader picks
 //! whatever `libpython3.x.so` it finds first, here Debian's `/lib/x86_64-linux-gnu` copy with a
 //! different `sys.prefix` and no access to the venv the project built against, and it does so
-//! silently (measured; see the README's simulator section). With the rpath, the binary, the test
+//! silently (measured; see python/README.md). With the rpath, the binary, the test
 //! executables and the venv all agree on one interpreter.
 
 fn main() {

@@ -1,8 +1,8 @@
-//! Throughput of the object-discovery metric engine at the paper's evaluation size: soft masks
-//! on a 16×16 patch grid (DINOv2-B/14 at 224), K = 7 slots, GT at 320×320 (the center-crop
-//! protocol, `ocl-spec.md` §E.4), 10 instance channels with 3–8 objects, VOC-like void borders
-//! on a third of the images. Times `MetricAccumulator::update` (upsampling, argmax, targets,
-//! FG-ARI, mBO^i, mBO^c, CorLoc) over the whole set.
+//! Throughput of the object-discovery metric engine at the paper's evaluation size: soft masks on a
+//! 16×16 patch grid (DINOv2-B/14 at 224), K = 7 slots, GT at 320×320 (the center-crop protocol,
+//! docs/stage1.md#resolution), 10 instance channels with 3–8 objects, VOC-like void borders on a
+//! third of the images. Times `MetricAccumulator::update` (upsampling, argmax, targets, FG-ARI,
+//! mBO^i, mBO^c, CorLoc) over the whole set.
 //!
 //! `cargo bench --bench metrics` (release profile), optionally followed by
 //! `-- --images N --size S --slots K --grid G --threads T --chunk B`.

@@ -1,6 +1,6 @@
 # Copied unchanged (below this header) from the STORM project's shared benchmark folder
 # (shared/bench/torch_storm_step.py, written for this project as the PyTorch side of
-# `storm bench pretrain-step`; README "Benchmarks"). Needs torch: pip install torch.
+# `storm bench pretrain-step`; docs/performance.md). Needs torch: pip install torch.
 """PyTorch reference of one STORM stage-1 training step on cached frozen features, for side-by-side
 speed comparison with the Rust implementation. Architecture per DINOSAUR/OCLF + STORM losses.
 usage: torch_storm_step.py [--batch B] [--patches N] [--feat D] [--clip-dim E] [--slots K] [--steps S] [--threads T] [--autocast bf16]

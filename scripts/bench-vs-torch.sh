@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# storm against PyTorch on this machine, in one sitting (README "Benchmarks": the quiet-machine
+# storm against PyTorch on this machine, in one sitting
+# (docs/performance.md#storm-against-pytorch-f32: the quiet-machine
 # tables): for each storm binary given (default target/release/storm), the stage-1 step at two
 # sizes, the DINOv2 backbones and the closed loop, then the same in PyTorch eager f32 from
 # ./.venv-torch (scripts/setup-torch.sh). The load average is printed between the blocks: the

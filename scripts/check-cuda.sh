@@ -3,7 +3,8 @@
 # CUDA install: nvcc comes from PyPI (the nvidia-cuda-nvcc wheel) in a small venv, which is all
 # candle's kernel build needs to compile its .cu files to PTX; only linking a binary would need
 # the CUDA runtime libraries, and `check` does not link. What this proves is that storm and
-# candle's CUDA backend compile together; CUDA parity and speed need a GPU (README "Benchmarks").
+# candle's CUDA backend compile together; CUDA parity and speed need a GPU
+# (docs/performance.md#cuda).
 #
 #   scripts/check-cuda.sh [VENV_DIR]        default: ./.venv-cuda
 #

@@ -2,7 +2,7 @@
 
     pip install rerun-sdk==0.36.3 && python scripts/inspect-rrd.py RUN/viz.rrd
 
-How the README's check of `storm pretrain --rerun` was made (rerun's own reader, not ours).
+How the check of `storm pretrain --rerun` in docs/stage1.md was made (rerun's own reader, not ours).
 """
 
 import sys

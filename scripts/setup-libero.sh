@@ -5,7 +5,8 @@
 #   scripts/setup-libero.sh [VENV_DIR]        default: ./.venv-libero
 #   storm --python-venv .venv-libero rollout --env libero --suite libero_90 --task 0 --policy zero
 #
-# What it installs, and why this way (robot-ecosystem.md §3.0, all from PyPI):
+# What it installs, and why this way (all from PyPI;
+# docs/simulators.md#how-the-libero-venv-is-built):
 # - robosuite 1.4.0 (LIBERO breaks on 1.5), mujoco 3.3.0 (3.3.3 darkens LIBERO-Object floors,
 #   >= 3.4 tilts a LIBERO-spatial bowl after reset), bddl 1.0.1, and LIBERO's light run-time
 #   dependencies; then `libero` 0.1.1 itself with --no-deps, because its declared dependencies

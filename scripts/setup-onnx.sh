@@ -13,7 +13,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${1:-$here/.venv-onnx}"
 python="${PYTHON:-python3}"
 
-# The versions the parity numbers in the README were measured with.
+# The versions the parity numbers in docs/checkpoints.md were measured with.
 pins=(
   "onnx==1.23.2"
   "onnxruntime==1.32.0"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The venv of the PyTorch reference benchmarks (benches/torch_*.py), to compare `storm bench` with
-# PyTorch side by side on the same machine and threads (README "Benchmarks").
+# PyTorch side by side on the same machine and threads (docs/performance.md).
 #
 #   scripts/setup-torch.sh [VENV_DIR]        default: ./.venv-torch
 #
@@ -13,7 +13,7 @@ here="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${1:-$here/.venv-torch}"
 python="${PYTHON:-python3}"
 
-# The versions the README's PyTorch numbers were measured with.
+# The versions the PyTorch numbers in docs/performance.md were measured with.
 pins=(
   "torch==2.15.0"
   "numpy==2.4.6"

@@ -10,12 +10,12 @@
 # does, and it costs a third of the training. Stage 1 (the modules of storm, storm-frozen and
 # dinosaur) trains on frames of the same tasks from other seeds, in distribution only by default
 # (S1_SHIFTS="none"), so no visual model has seen an evaluation shift before evaluation; set
-# S1_SHIFTS="none lighting:dark" for the mixed stage 1 of the README's discovery table.
+# S1_SHIFTS="none lighting:dark" for the mixed stage 1 of the discovery table in docs/results.md.
 #
 # Every stage resumes: rerun the script after an interruption and finished work is skipped
 # (collect and eval resume by themselves; a finished policy or module folder is kept).
 #
-#   bash scripts/table2-mini.sh                       # everything (hours here: README)
+#   bash scripts/table2-mini.sh                       # everything (hours: docs/results.md)
 #   OUT=runs/table2-drawer TASKS=drawer-open-v3 MODELS="none dinov2 storm" bash scripts/table2-mini.sh
 #
 # (a subset in its own OUT: a finished policy folder is kept as it is, so a folder trained on fewer
@@ -43,7 +43,7 @@ THREADS=${THREADS:-2}
 EVAL_WORKERS=${EVAL_WORKERS:-2}
 EVAL_THREADS=${EVAL_THREADS:-1}
 NICE=${NICE:-10}
-export CANDLE_NUM_THREADS=1 # gemm on $THREADS, elementwise on 1: the README's best setting here
+export CANDLE_NUM_THREADS=1 # gemm on $THREADS, elementwise on 1 (docs/performance.md#threads)
 
 s() { nice -n "$NICE" "$STORM" "$@"; }
 stamp() { echo "[$(date -u +%H:%M:%S)] $*" >&2; }

@@ -15,7 +15,7 @@
 //! | §IV object discovery (Table I) and success rates in and out of distribution (Tables II–IV) | [`eval`] |
 //! | stage 1 (§IV-A pre-training) and stage 2 (§III-C joint slot–policy training) | [`train`] |
 //!
-//! Imports point one way, from `util` up to `cli` (see the README's architecture section;
+//! Imports point one way, from `util` up to `cli` (see docs/architecture.md;
 //! `tests/layering.rs` enforces it).
 
 pub mod backbones;

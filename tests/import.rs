@@ -151,7 +151,8 @@ fn imported_dinov2_matches_onnxruntime_and_broken_graphs_are_refused() {
     let want = candle_core::safetensors::load(&reference, &Device::Cpu).unwrap();
     for name in ["last_block", "last_hidden_state"] {
         let d = common::max_abs_diff(&got[name], &want[name]);
-        // Printed so that the README's number can be re-measured: `cargo test --test import -- --nocapture`.
+        // Printed so that docs/checkpoints.md's numbers can be re-measured: `cargo test --test
+        // import -- --nocapture`.
         println!(
             "{name}: max |storm - onnxruntime| = {d:.3e} at 224 (shape {:?})",
             got[name].dims()

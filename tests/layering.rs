@@ -1,4 +1,4 @@
-//! The dependency rule of the README's architecture section: imports point one way.
+//! The dependency rule of docs/architecture.md#the-dependency-rule: imports point one way.
 //! Each folder of `src/` may use `crate::` paths only into the folders listed for it.
 
 use std::path::Path;

@@ -786,8 +786,9 @@ fn every_visual_model_trains_and_storm_and_blind_policies_play_through_rollout()
     };
     let (ok, _, err) = eval(&policy, &ev, &["--record", "1"]);
     assert!(ok, "{err}");
-    // --record keeps episode 0 of each setting; a rerun build adds its recording, the slot
-    // masks drawn over the frames (read back with scripts/inspect-rrd.py: README).
+    // --record keeps episode 0 of each setting; a rerun build adds its recording, the slot masks
+    // drawn over the frames (read back with scripts/inspect-rrd.py:
+    // docs/evaluation.md#the-evaluation-folder).
     let recs = read_jsonl(&ev.join("episodes.jsonl"));
     let kept: Vec<_> = recs.iter().filter(|r| !r["video"].is_null()).collect();
     assert_eq!(kept.len(), 2, "{recs:?}");

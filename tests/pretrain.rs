@@ -199,7 +199,7 @@ fn last_json(path: &std::path::Path, key: &str) -> serde_json::Value {
 
 /// configs/pretrain-cpu.toml on `storm synth` scenes with the tiny fixture backbones, through
 /// the real binary: the reconstruction loss falls and held-out FG-ARI beats the untrained module.
-/// Measured on this 2-core machine (README): held-out FG-ARI 0.7 untrained vs 9.9 after 600
+/// Measured on a 2-core machine: held-out FG-ARI 0.7 untrained vs 9.9 after 600
 /// steps; the assertion asks for a 3-point margin. Random-weight backbones carry little object information,
 /// so absolute values stay low.
 #[test]

@@ -1,7 +1,7 @@
 //! rerun recordings (only with `--features rerun`; the default build's refusal of `--rerun` is
-//! tested in tests/pretrain.rs). Checked here: the file is rerun's RRD format and grows with
-//! what is logged. Its content was also read back with rerun-sdk 0.36.3's `RrdReader`
-//! (loss entities per step, the held-out image, the decoder masks; see README).
+//! tested in tests/pretrain.rs). Checked here: the file is rerun's RRD format and grows with what
+//! is logged. Its content was also read back with rerun-sdk 0.36.3's `RrdReader` (loss entities per
+//! step, the held-out image, the decoder masks; see docs/stage1.md#recording-a-run-for-rerun).
 #![cfg(feature = "rerun")]
 
 use storm::viz::Recorder;

@@ -1,4 +1,6 @@
-"""LIBERO / robomimic HDF5 demonstration files, read for storm::envs::hdf5 (robot-ecosystem.md 3.4).
+"""LIBERO / robomimic HDF5 demonstration files, read for storm::envs::hdf5.
+
+The layouts: docs/simulators.md#hdf5-demonstrations.
 
 Two layouts share the robomimic container (data/demo_<i>/{obs/*, actions, states, rewards, dones}):
 

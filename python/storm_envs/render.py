@@ -12,8 +12,9 @@ import mujoco
 import numpy as np
 
 # MetaWorld's corner cameras are mounted upside down: after the usual vertical OpenGL flip their
-# frames are still rotated by 180 degrees (robot-ecosystem.md 1.2; LeRobot flips both axes). A
-# vertical-only flip would mirror the scene left-right. The other cameras are upright.
+# frames are still rotated by 180 degrees (docs/simulators.md#cameras-and-render-recipes; LeRobot
+# flips both axes). A vertical-only flip would mirror the scene left-right. The other cameras are
+# upright.
 ROTATED_180 = frozenset({"corner", "corner2", "corner3", "corner4"})
 
 # (raw buffer row order is bottom-up)  upright: flip rows;  rotated: flip columns only.

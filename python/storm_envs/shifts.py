@@ -1,4 +1,4 @@
-"""Run-time out-of-distribution scenes for MetaWorld (robot-ecosystem.md 2.4, verified recipes).
+"""Run-time out-of-distribution scenes for MetaWorld (docs/simulators.md#visual-shifts).
 
 `Scene(env)` recompiles the env's model once, through MjSpec, with extra *render-only* content:
 a pool of distractor bodies (no joints, contype = conaffinity = 0, hidden with alpha 0) and

@@ -208,7 +208,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // candle's own pool runs the small elementwise ops and waits for them in a spin barrier:
         // on a shared or small machine the main thread spins until a descheduled worker gets a
-        // core (62 % of a DINOv2 forward under load, README "Where the time goes"). gemm and our
+        // core (62 % of a DINOv2 forward under load: docs/performance.md#threads). gemm and our
         // fused kernels use rayon, whose caller does the work itself when no worker is free; the
         // rest are memory-bound and cheaper on one thread.
         std::env::set_var("CANDLE_NUM_THREADS", "1");

@@ -2,8 +2,9 @@
 //!
 //! Names come from the categories; each annotation's segmentation (polygons, compressed or
 //! uncompressed RLE) is decoded by [`super::rle`] exactly as `annToMask`. Crowd annotations
-//! (`iscrowd = 1`) are not objects: their union becomes the record's ignore mask, the regions OCLF's
-//! evaluation leaves out (ocl-spec §E). Images without annotations are kept, with no objects.
+//! (`iscrowd = 1`) are not objects: their union becomes the record's ignore mask, the regions
+//! OCLF's evaluation leaves out (docs/stage1.md#datasets). Images without annotations are kept,
+//! with no objects.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -1,5 +1,6 @@
 //! Demonstration episodes on disk: one safetensors file per episode plus JSON metadata, laid out
-//! after LeRobot v3 (robot-ecosystem.md §4.1) so that import and export are a mapping of names.
+//! after LeRobot v3 (docs/simulators.md#episode-files) so that import and export are a mapping of
+//! names.
 //!
 //! ```text
 //! ROOT/meta/info.json                     dataset schema: env, fps, render config, shift, features
@@ -36,8 +37,9 @@
 //! Format v2 stores every u8 frame tensor `X` losslessly as one PNG per frame ([`super::frames`]):
 //! `X.png` (u8, the streams back to back) and `X.png_offsets` (i64, T + 1), with `X`'s shape in
 //! `__metadata__["storm.frames"]` (`{"X": [T, H, W, 3]}`); [`EpisodeStore::load`] decodes them, so
-//! readers see `X` as in v1. MetaWorld renders shrink 2.5 × this way (README). v1 files
-//! (raw frames) still read, and a v1 dataset that is extended stays v1.
+//! readers see `X` as in v1. MetaWorld renders shrink 2.5 × this way
+//! (docs/simulators.md#episode-files). v1 files (raw frames) still read, and a v1 dataset that is
+//! extended stays v1.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Read;

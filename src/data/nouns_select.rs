@@ -1,7 +1,7 @@
 //! Which objects of an image condition slots, as CTRL-O's `SelectConditioningInfoVG` chooses them
-//! (ocl-spec §D.3): with `n` named instances and `K` slots, all `n` in order if `n ≤ K`, otherwise
-//! `K` drawn uniformly without replacement. Conditioned slots come first; the remaining `K − n` are
-//! free (name "other", index −1, mask 0).
+//! (docs/stage1.md#which-objects-condition-slots): with `n` named instances and `K` slots, all `n`
+//! in order if `n ≤ K`, otherwise `K` drawn uniformly without replacement. Conditioned slots come
+//! first; the remaining `K − n` are free (name "other", index −1, mask 0).
 //!
 //! The random draw comes from the caller's RNG, so that a training run decides its stream (and can
 //! save and restore it) and the same seed gives the same selection.

@@ -1,5 +1,6 @@
-//! VG-COCO as CTRL-O stores it: webdataset tar shards whose members are `<key>.<field>.npy[.gz]` and
-//! `<key>.<field>.json[.gz]` (ocl-spec §D.7; `tests/fixtures/README.md` lists the fields).
+//! VG-COCO as CTRL-O stores it: webdataset tar shards whose members are `<key>.<field>.npy[.gz]`
+//! and `<key>.<field>.json[.gz]` (docs/stage1.md#datasets; `tests/fixtures/README.md` lists the
+//! fields).
 //!
 //! A shard is indexed once (member headers only, seeking past the data), so samples can be read in
 //! any order, as a shuffled loader needs. Images are stored **BGR** (written with OpenCV) and are

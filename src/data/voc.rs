@@ -2,9 +2,9 @@
 //! `SegmentationClass/<id>.png`, palette PNGs whose **indices** are the labels (instance number or
 //! class index, 0 = background, 255 = void border), listed by `ImageSets/Segmentation/<split>.txt`.
 //!
-//! As OCLF's `VOCInstanceMasksToDenseMasks` (ocl-spec §E.4): one object per instance index, its class
-//! read from the class PNG, and void pixels (255 in either PNG) as the ignore mask that every metric
-//! leaves out.
+//! As OCLF's `VOCInstanceMasksToDenseMasks` (docs/stage1.md#datasets): one object per instance
+//! index, its class read from the class PNG, and void pixels (255 in either PNG) as the ignore mask
+//! that every metric leaves out.
 
 use std::io::BufReader;
 use std::path::{Path, PathBuf};

@@ -1,5 +1,5 @@
-//! Import of LIBERO / robomimic HDF5 demonstrations (robot-ecosystem.md §3.4) into the episode
-//! format of `data::episodes`, one file per demo. h5py reads the arrays
+//! Import of LIBERO / robomimic HDF5 demonstrations (docs/simulators.md#hdf5-demonstrations) into
+//! the episode format of `data::episodes`, one file per demo. h5py reads the arrays
 //! (`python/storm_envs/hdf5_io.py`); the frames cross once, as the episode buffer is filled.
 //!
 //! Mapping: `obs/agentview_rgb` → `observation.images.agentview`, `obs/eye_in_hand_rgb` →

@@ -1,4 +1,5 @@
-//! The embedded interpreter: the only pyo3 user in the crate (architecture.md §5).
+//! The embedded interpreter; `envs` is the crate's only pyo3 user
+//! (docs/architecture.md#the-dependency-rule).
 //!
 //! Start-up, once per process ([`start`]):
 //! 1. `MUJOCO_GL` (default `egl`) and the matching `PYOPENGL_PLATFORM` go into the process

@@ -1,4 +1,5 @@
-//! How frames are made, as a config recorded with every dataset (robot-ecosystem.md §0, §1.2).
+//! How frames are made, as a config recorded with every dataset
+//! (docs/simulators.md#cameras-and-render-recipes).
 //!
 //! Two recipes. `fast` (the default) turns off shadows, multi-sample anti-aliasing, reflections
 //! and the skybox: about 10 ms per 224² frame on a CPU rasteriser instead of 110–170 ms. `default`

@@ -1,7 +1,7 @@
 //! Visual out-of-distribution shifts (paper §IV: new distractors, lighting, textures), applied at
 //! reset from an RNG seeded by the episode seed; the recipes are in `python/storm_envs/shifts.py`
-//! (robot-ecosystem.md §2.4). Written as `none`, `lighting:dark|bright|coloured|side`, `texture`,
-//! `distractors:easy|medium|hard` (1, 3 and 10 extra objects).
+//! (docs/simulators.md#visual-shifts). Written as `none`, `lighting:dark|bright|coloured|side`,
+//! `texture`, `distractors:easy|medium|hard` (1, 3 and 10 extra objects).
 
 use serde::{Deserialize, Serialize};
 

@@ -1,14 +1,14 @@
 //! Object discovery with a trained STORM module (paper §IV-A, Table I): run the module over a
 //! dataset, score its masks with the OCLF metric engine, and draw overlays.
 //!
-//! Protocol (OCLF `metrics_coco_ccrop.yaml` / `metrics_voc2012_masks_ccrop.yaml`, ocl-spec §E.4):
-//! the image is resized (short side) to the module's input size and centre-cropped; the GT
-//! masks are resized with nearest-exact so that their short side is 320 and centre-cropped to
-//! 320 × 320; the soft masks `(K, g, g)` are upsampled bilinearly to that size inside the metric.
-//! `Protocol::Full` instead squashes the image to the input size and scores at the GT's original
-//! resolution. Masks are the decoder's alpha masks by default (what DINOSAUR and CTRL-O report);
-//! the slot-attention masks are selectable. Slots are conditioned on the image's nouns where the
-//! dataset names its objects (CTRL-O's selection, seeded), unconditioned otherwise.
+//! Protocol (OCLF `metrics_coco_ccrop.yaml` / `metrics_voc2012_masks_ccrop.yaml`,
+//! docs/stage1.md#resolution): the image is resized (short side) to the module's input size and
+//! centre-cropped; the GT masks are resized with nearest-exact so that their short side is 320 and
+//! centre-cropped to 320 × 320; the soft masks `(K, g, g)` are upsampled bilinearly to that size
+//! inside the metric. `Protocol::Full` instead squashes the image to the input size and scores at
+//! the GT's original resolution. Masks are the decoder's alpha masks by default (what DINOSAUR and
+//! CTRL-O report); the slot-attention masks are selectable. Slots are conditioned on the image's
+//! nouns where the dataset names its objects (CTRL-O's selection, seeded), unconditioned otherwise.
 
 use std::path::Path;
 

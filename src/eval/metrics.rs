@@ -1,7 +1,7 @@
 //! Object-discovery metrics as OCLF computes them (`ocl/metrics/masks.py`, `ocl/metrics/utils.py`;
-//! `ocl-spec.md` §E, §D.6): pure per-image functions over a [`Contingency`] table, and the
-//! [`MetricAccumulator`] (OCLF's `update` / `compute` over float64 state) that scores batches of
-//! soft masks.
+//! docs/stage1.md#how-discovery-is-scored): pure per-image functions over a [`Contingency`] table,
+//! and the [`MetricAccumulator`] (OCLF's `update` / `compute` over float64 state) that scores
+//! batches of soft masks.
 //!
 //! Every metric here reads the same per-image table: `counts[g][k]`, the number of kept pixels
 //! of GT mask `g` that the argmax gave to slot `k`, and `pred_sizes[k]`, the number of kept
@@ -551,7 +551,7 @@ mod tests {
         adjusted_rand_index(&Contingency::from_labels(pred, &truth, np, nt))
     }
 
-    // OCLF tests/test_metrics.py vectors (ocl-spec.md §E.1).
+    // OCLF tests/test_metrics.py vectors (docs/stage1.md#fg-ari).
     #[test]
     fn ari_reference_vectors() {
         let v = ari_labels(&[0, 0, 1, 1, 2, 2], &[0, 0, 0, 1, 1, 1]);
@@ -589,7 +589,7 @@ mod tests {
         );
     }
 
-    // OCLF tests/test_metrics.py vectors (ocl-spec.md §E.2).
+    // OCLF tests/test_metrics.py vectors (docs/stage1.md#mbo).
     #[test]
     fn best_overlap_reference_vectors() {
         // Prediction all slot 0; GT halves {0,1} and {2,3}: each IoU = 2/4.

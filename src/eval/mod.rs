@@ -13,10 +13,10 @@
 //! - [`results`]: per-(task, shift) rates, ID / OOD means, `results.json` / `.md`, the merged
 //!   tables of `storm report`.
 //!
-//! **Object discovery (paper §IV-A, Table I):**
-//! FG-ARI, mBO^i, mBO^c, plus CorLoc and CTRL-O's binding hits, computed exactly as the
-//! object-centric-learning-framework (OCLF, DINOSAUR's code base) computes them
-//! (`ocl/metrics/masks.py`, `ocl/metrics/utils.py`; facts in `ocl-spec.md` §E and §D.6).
+//! **Object discovery (paper §IV-A, Table I):** FG-ARI, mBO^i, mBO^c, plus CorLoc and CTRL-O's
+//! binding hits, computed exactly as the object-centric-learning-framework (OCLF, DINOSAUR's code
+//! base) computes them (`ocl/metrics/masks.py`, `ocl/metrics/utils.py`; the rules in
+//! docs/stage1.md#how-discovery-is-scored).
 //!
 //! - [`masks`]: soft slot masks `(B, K, h, w)` → bilinear upsampling to the GT size
 //!   (`align_corners = false`) fused with the argmax over slots; per-pixel GT targets (overlaps,

@@ -1,5 +1,5 @@
 //! The GMM action head's distribution, as robomimic's `GMMActorNetwork` builds it
-//! (robot-ecosystem.md §5.1): per predicted step, `M` modes with means `tanh(raw)` (actions are
+//! (docs/stage2.md#the-gmm-head): per predicted step, `M` modes with means `tanh(raw)` (actions are
 //! normalised to [-1, 1]), diagonal scales `softplus(raw) + min_std`, and mode logits;
 //! `MixtureSameFamily(Categorical(logits), Independent(Normal(means, scales), 1))`. The loss is the
 //! negative log-likelihood of the demonstrated action. Evaluation uses robomimic's low-noise mode

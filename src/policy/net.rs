@@ -6,8 +6,9 @@
 //! attends to every token) reads the `[ACT]` output into the action head.
 //!
 //! Where the paper is silent, the defaults are those of the PyTorch study of this architecture on
-//! this machine (bc-feasibility.md §5: d 128, 4 heads, feed-forward 256, 2 layers, dropout 0.1,
-//! AdamW 5e-4 with 200 warm-up steps), which reached 93–100% with privileged state tokens.
+//! a 2-core CPU (docs/stage2.md#the-pytorch-reference-study: d 128, 4 heads, feed-forward 256, 2
+//! layers, dropout 0.1, AdamW 5e-4 with 200 warm-up steps), which reached 93–100% with privileged
+//! state tokens.
 
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;

@@ -2,10 +2,10 @@
 //! returned to the kernel and faulted back in, zeroed, page by page on the next op.
 //!
 //! candle allocates a fresh buffer for every op's output. glibc serves blocks above its mmap
-//! threshold (dynamic, at most 32 MiB) with `mmap` and gives them back with `munmap` on free,
-//! and trims the heap's free top; either way the next op's buffer starts as untouched pages:
-//! a page fault and a kernel `clear_page` per 4 KiB. In `perf` profiles of the stage-1 step and
-//! the DINOv2 forward that was 11–20 % of the time (README "Where the time goes").
+//! threshold (dynamic, at most 32 MiB) with `mmap` and gives them back with `munmap` on free, and
+//! trims the heap's free top; either way the next op's buffer starts as untouched pages: a page
+//! fault and a kernel `clear_page` per 4 KiB. In `perf` profiles of the stage-1 step and the DINOv2
+//! forward that was 11–20 % of the time (docs/performance.md#where-the-time-goes-2026-12-17).
 
 /// Fix glibc's mmap threshold at its maximum (32 MiB on 64-bit; larger blocks still get their
 /// own mapping) and raise the trim threshold to 1 GiB. Call once at start-up; a no-op on other
