@@ -203,6 +203,37 @@ impl FrozenModels {
         Ok(models)
     }
 
+    /// The key of a feature cache of these models' outputs (`kind` names the cache): for each
+    /// part, what changes that output and nothing else, so that caches of different outputs
+    /// share nothing by accident and a cache is reused wherever its output is the same.
+    pub fn cache_key(
+        &self,
+        cfg: &ModelsConfig,
+        kind: &str,
+        parts: &[CacheKeyPart],
+    ) -> Result<serde_json::Value> {
+        let mut key = serde_json::json!({ "kind": kind });
+        for part in parts {
+            match part {
+                CacheKeyPart::Dinov2 => {
+                    key["dinov2"] = self.dinov2_weights.fingerprint()?.into();
+                    key["pos_interp"] = serde_json::to_value(cfg.pos_interp)?;
+                }
+                CacheKeyPart::DenseClip => {
+                    key["clip"] = self.clip_weights.fingerprint()?.into();
+                    key["clip_size"] = self.clip_size.into();
+                    key["dense"] = serde_json::to_value(cfg.dense)?;
+                }
+                CacheKeyPart::ClipText => {
+                    key["clip"] = self.clip_weights.fingerprint()?.into();
+                    key["tokenizer"] = self.tokenizer_path.display().to_string().into();
+                }
+                CacheKeyPart::Field(name, value) => key[*name] = value.clone(),
+            }
+        }
+        Ok(key)
+    }
+
     /// The fingerprints to record with a module trained on these models.
     pub fn fingerprints(&self) -> Result<Fingerprints> {
         Ok(Fingerprints {
@@ -210,6 +241,19 @@ impl FrozenModels {
             clip: self.clip_weights.fingerprint()?,
         })
     }
+}
+
+/// One part of a feature cache's key ([`FrozenModels::cache_key`]).
+#[derive(Debug, Clone)]
+pub enum CacheKeyPart<'a> {
+    /// DINOv2's weights and position interpolation.
+    Dinov2,
+    /// CLIP's weights, input size and dense mode.
+    DenseClip,
+    /// CLIP's weights and tokenizer.
+    ClipText,
+    /// Anything else the cached output depends on (input size, camera, source folder, layer).
+    Field(&'a str, serde_json::Value),
 }
 
 /// The frozen models of a run, loaded.
@@ -298,13 +342,7 @@ impl FrozenModels {
         images: &[&RgbImage],
         device: &Device,
     ) -> Result<Tensor> {
-        let views: Vec<(&[u8], usize, usize)> = images
-            .iter()
-            .map(|im| (im.data.as_slice(), im.height, im.width))
-            .collect();
-        Ok(self
-            .dinov2
-            .patch_features(&pre.apply_batch(&views, device)?)?)
+        dinov2_patch_features(&self.dinov2, pre, images, device)
     }
 
     /// Dense CLIP features `(B, N, E)` on the same crop and grid.
@@ -345,6 +383,21 @@ impl FrozenModels {
             .forward(&self.tokenizer.encode_batch(texts)?)?
             .embeds)
     }
+}
+
+/// Patch features `(B, N, F)` (last block, no final norm) of `net` on RGB images under `pre`:
+/// the frozen DINOv2's and a fine-tuned one's alike.
+pub fn dinov2_patch_features(
+    net: &Dinov2,
+    pre: &Preprocess,
+    images: &[&RgbImage],
+    device: &Device,
+) -> Result<Tensor> {
+    let views: Vec<(&[u8], usize, usize)> = images
+        .iter()
+        .map(|im| (im.data.as_slice(), im.height, im.width))
+        .collect();
+    Ok(net.patch_features(&pre.apply_batch(&views, device)?)?)
 }
 
 /// Preprocessing of the DINOv2 input (DINOSAUR's: short side to the size, centre crop, ImageNet

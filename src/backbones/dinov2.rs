@@ -286,10 +286,6 @@ impl Dinov2 {
         self.layers.len()
     }
 
-    pub fn num_registers(&self) -> usize {
-        self.cfg.num_register_tokens
-    }
-
     /// The position embeddings `(1, 1 + gh·gw, D)` for a `gh × gw` patch grid, cached per input
     /// size when the weights are frozen.
     fn position_embeddings_for(&self, h: usize, w: usize, grid: (usize, usize)) -> Result<Tensor> {

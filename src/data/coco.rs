@@ -173,10 +173,6 @@ impl CocoDataset {
         self.images.is_empty()
     }
 
-    pub fn annotation_file(&self) -> &Path {
-        &self.ann_path
-    }
-
     pub fn image_dir(&self) -> &Path {
         &self.image_dir
     }

@@ -20,6 +20,16 @@ use candle_core::{DType, Device, Tensor};
 use crate::util::fs::{atomic_write, save_safetensors};
 use crate::util::hash::{fnv1a, FNV_OFFSET};
 
+/// The dtype the cache stores entries in.
+pub const STORAGE_DTYPE: DType = DType::F16;
+
+/// `t` as the cache gives it back once stored: rounded to [`STORAGE_DTYPE`], as f32. A consumer
+/// that computes features live (a rollout) applies it, so that it sees exactly what a model
+/// trained on cached features saw.
+pub fn as_stored(t: &Tensor) -> candle_core::Result<Tensor> {
+    t.to_dtype(STORAGE_DTYPE)?.to_dtype(DType::F32)
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum CacheError {
     #[error("feature cache {path}: {message}")]
@@ -147,7 +157,7 @@ impl FeatureCache {
         for (id, fields) in &entries {
             for (field, t) in fields {
                 let t = t
-                    .to_dtype(DType::F16)
+                    .to_dtype(STORAGE_DTYPE)
                     .and_then(|t| t.to_device(&Device::Cpu));
                 let t = t.map_err(|e| CacheError::Compute(e.to_string()))?;
                 tensors.insert(format!("{id}/{field}"), t);

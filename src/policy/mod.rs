@@ -1,4 +1,4 @@
-//! Level 3: stage 2 of STORM (paper §III-C, Fig. 1b): a policy that acts from slots.
+//! Level 4: stage 2 of STORM (paper §III-C, Fig. 1b): a policy that acts from slots.
 //!
 //! Every policy, learned or fixed, implements [`Policy`]: `reset` at the start of an episode,
 //! `act` once per environment step (a learned policy predicts a chunk of actions and queues
@@ -14,6 +14,7 @@
 //! | [`head`], [`gmm`] | the action head: MSE or robomimic's GMM |
 //! | [`normalize`] | action and proprioception normalisation from demo statistics |
 //! | [`export`] | the exported policy folder ([`export::PolicyInfo`]) |
+//! | [`visual_model`] | [`visual_model::VisualModel`]: the one path from frames to visual tokens, for training and acting |
 //! | [`rollout`] | [`rollout::LearnedPolicy`]: history, action queue, temporal ensembling |
 
 pub mod export;
@@ -25,6 +26,7 @@ pub mod net;
 pub mod normalize;
 pub mod rollout;
 pub mod visual;
+pub mod visual_model;
 
 pub use crate::envs::Observation;
 

@@ -138,6 +138,7 @@ pub struct Widths {
 }
 
 /// One batch of policy inputs (already normalised).
+#[derive(Debug, Clone)]
 pub struct PolicyInput {
     /// `(B, T, V, C)`, or None when the visual model has no tokens.
     pub visual: Option<Tensor>,
@@ -306,9 +307,4 @@ impl PolicyNet {
         self.head
             .predict(&act, self.cfg.chunk, self.widths.action_dim)
     }
-}
-
-/// The number of tokens a sequence has (for benchmarks and docs).
-pub fn sequence_len(cfg: &PolicyConfig, w: &Widths) -> usize {
-    cfg.history * (1 + w.visual_tokens) + 2
 }

@@ -16,14 +16,15 @@ use candle_nn::VarMap;
 use super::export::PolicyInfo;
 use super::mask_encoding::MaskEncoder;
 use super::net::{PolicyInput, PolicyNet};
-use super::visual::{pooled_patches, state_tokens, VisualKind, STATE_TOKEN, STATE_TOKENS};
+use super::visual::VisualKind;
+use super::visual_model::{FrameInputs, TextEmbeddings, VisualModel};
 use super::{Observation, Policy, PolicyError, SlotView};
 use crate::checkpoint::load_varmap;
 use crate::data::image::RgbImage;
 use crate::data::nouns_select::select_nouns;
 use crate::nn::init::trainable;
 use crate::pipeline::{load_module, BackboneOverrides, FrozenModels, ModuleInfo};
-use crate::slots::{noun_rng, SlotInit, StormModule};
+use crate::slots::{noun_rng, SlotInit};
 use crate::util::rng::Rng;
 
 fn file_err(path: &Path, e: impl std::fmt::Display) -> PolicyError {
@@ -45,9 +46,9 @@ pub struct LearnedPolicy {
     dir: PathBuf,
     info: PolicyInfo,
     models: FrozenModels,
-    module: Option<StormModule>,
+    visual: VisualModel,
     net: PolicyNet,
-    mask_encoder: MaskEncoder,
+    text: TextEmbeddings,
     device: Device,
     // Per episode.
     task: Option<Tensor>,
@@ -63,6 +64,8 @@ pub struct LearnedPolicy {
     view: Option<SlotView>,
     /// Network queries since the last reset (for tests and benchmarks).
     pub queries: usize,
+    /// The inputs of the last query (what the policy network saw).
+    pub last_input: Option<PolicyInput>,
 }
 
 impl LearnedPolicy {
@@ -108,13 +111,22 @@ impl LearnedPolicy {
         let tensors =
             candle_core::safetensors::load(&wpath, device).map_err(|e| file_err(&wpath, e))?;
         load_varmap(&map, &tensors, &wpath).map_err(|e| file_err(&wpath, e))?;
+        let visual = VisualModel {
+            kind: vk,
+            grid: models.grid,
+            pool_grid: info.policy.dinov2_grid,
+            module,
+            mask_encoder,
+            finetuned: None,
+            device: device.clone(),
+        };
         Ok(Self {
             dir: dir.to_path_buf(),
             info,
             models,
-            module,
+            visual,
             net,
-            mask_encoder,
+            text: TextEmbeddings::default(),
             device: device.clone(),
             task: None,
             init: None,
@@ -126,6 +138,7 @@ impl LearnedPolicy {
             slot_labels: Vec::new(),
             view: None,
             queries: 0,
+            last_input: None,
         })
     }
 
@@ -188,35 +201,21 @@ impl LearnedPolicy {
         })
     }
 
-    /// Visual tokens `(1, V, C)` of one frame, and for slot models its slot-attention masks
-    /// `(1, K, N)`.
+    /// Visual tokens `(1, V, C)` of one frame through the policy's [`VisualModel`], and for
+    /// slot models its slot-attention masks `(1, K, N)`.
     fn encode(&mut self, f: &HistFrame) -> Result<(Option<Tensor>, Option<Tensor>), PolicyError> {
-        let vk = self.info.policy.visual;
-        Ok(match vk {
-            VisualKind::None => (None, None),
-            VisualKind::State => {
-                let s = state_tokens(&f.state).map_err(PolicyError::Usage)?;
-                let t = Tensor::from_vec(s, (1, STATE_TOKENS, STATE_TOKEN), &self.device)?;
-                (Some(t), None)
-            }
+        let input = match self.info.policy.visual {
+            VisualKind::None => FrameInputs::None,
+            VisualKind::State => FrameInputs::State(vec![f.state.as_slice()]),
             _ => {
                 let img = f.image.as_ref().expect("image kept for visual models");
-                let feats = self
-                    .models
-                    .dinov2_features(&[img], &self.device)
-                    .map_err(|e| PolicyError::Usage(e.to_string()))?;
-                if vk.pools_patches() {
-                    let t = pooled_patches(&feats, self.models.grid, self.info.policy.dinov2_grid)?;
-                    (Some(t), None)
-                } else {
-                    let module = self.module.as_ref().expect("slot module");
-                    let init = self.init.as_ref().expect("reset first");
-                    let (slots, masks) = module.encode(&feats, init, &mut self.noise)?;
-                    let code = self.mask_encoder.forward(&masks)?;
-                    (Some(Tensor::cat(&[slots, code], 2)?), Some(masks))
-                }
+                FrameInputs::Features(self.visual.features(&self.models, &[img], &self.device)?)
             }
-        })
+        };
+        let out = self
+            .visual
+            .tokens(&input, self.init.as_ref(), &mut self.noise)?;
+        Ok((out.tokens, out.slots.map(|(_, m)| m)))
     }
 
     /// Query the network on the current history: the normalised chunk `(H, A)` as rows.
@@ -272,6 +271,7 @@ impl LearnedPolicy {
         };
         self.queries += 1;
         let chunk = self.net.predict(&input)?.squeeze(0)?;
+        self.last_input = Some(input);
         Ok(chunk.to_vec2::<f32>()?)
     }
 }
@@ -282,12 +282,7 @@ impl Policy for LearnedPolicy {
     }
 
     fn reset(&mut self, instruction: &str, seed: u64) -> Result<(), PolicyError> {
-        self.task = Some(
-            self.models
-                .text_embeddings(&[instruction])
-                .map_err(|e| PolicyError::Usage(e.to_string()))?
-                .get(0)?,
-        );
+        self.task = Some(self.text.get(&self.models, instruction)?);
         if let Some(s) = &self.info.slots {
             let nouns = self.nouns(instruction)?;
             let chosen = select_nouns(&nouns, s.num_slots, &mut noun_rng(seed, 0)).names;
@@ -299,11 +294,14 @@ impl Policy for LearnedPolicy {
                         .unwrap_or_else(|| format!("slot {k}"))
                 })
                 .collect();
-            self.init = Some(
-                self.models
-                    .noun_init(&[chosen], s.num_slots, &self.device)
-                    .map_err(|e| PolicyError::Usage(e.to_string()))?,
-            );
+            for n in &chosen {
+                self.text.get(&self.models, n)?;
+            }
+            self.init =
+                Some(
+                    self.text
+                        .slot_init(&[chosen], s.num_slots, s.text_dim, &self.device)?,
+                );
         }
         self.noise = Rng::stream(seed, "policy-slot-noise");
         self.history.clear();
@@ -312,6 +310,7 @@ impl Policy for LearnedPolicy {
         self.t = 0;
         self.view = None;
         self.queries = 0;
+        self.last_input = None;
         Ok(())
     }
 

@@ -1,7 +1,9 @@
-//! Level 5: training loops and their pieces (optimiser, schedule, clipping). Each loop calls
-//! small named functions (step, validate, save); the CLI only wires them.
+//! Level 6: training, stage 1 and stage 2, on one loop ([`learner::fit`]) and its pieces
+//! (optimiser, schedule, clipping, checkpoints of several models). A stage says what one step
+//! and one validation are ([`learner::TrainStep`]); the CLI only wires them.
 
 pub mod clip_grad;
+pub mod learner;
 pub mod optim;
 pub mod policy;
 pub mod pretrain;

@@ -10,7 +10,6 @@
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
@@ -24,13 +23,12 @@ use crate::data::{ImageRecord, FREE_NAME};
 use crate::eval::discovery::{score_batch, DiscoveryConfig};
 use crate::eval::{MetricAccumulator, MetricSummary};
 use crate::nn::init::trainable;
-use crate::pipeline::{export_module, FrozenModels, ModelsConfig, ModuleInfo};
+use crate::pipeline::{export_module, CacheKeyPart, FrozenModels, ModelsConfig, ModuleInfo};
 use crate::slots::{noun_rng, LossConfig, SlotInit, SlotsConfig, StormModule};
 use crate::train::clip_grad::clip_grad_norm;
+use crate::train::learner::{fit, LoopOptions, TrainStep};
 use crate::train::optim::AdamW;
-use crate::train::run::{new_adamw, resume, save, Cursor, Trained};
-use crate::train::schedule::warmup_cosine;
-use crate::util::log::MetricsLog;
+use crate::train::run::{new_adamw, Trained};
 use crate::util::rng::Rng;
 use crate::viz::Recorder;
 
@@ -122,28 +120,8 @@ impl PretrainConfig {
 /// instance names; validation also scores the masks).
 pub type Scene = ImageRecord;
 
-/// What `storm pretrain` was asked to do beyond the config.
-#[derive(Debug, Clone, Default)]
-pub struct PretrainOptions {
-    /// Continue from the run's last checkpoint.
-    pub resume: bool,
-    /// Stop after this step, as an interruption would, keeping the schedule of `optim.steps`.
-    pub stop_at: Option<u64>,
-    /// Hide the progress bar.
-    pub quiet: bool,
-    /// Record losses, the first held-out image and its slot masks to this rerun `.rrd` file
-    /// (needs a build with `--features rerun`).
-    pub rerun: Option<PathBuf>,
-}
-
-/// Resumable position in the data and the stochastic parts of training.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TrainState {
-    pub step: u64,
-    #[serde(flatten)]
-    pub cursor: Cursor,
-    pub noise_rng: Rng,
-}
+/// What `storm pretrain` was asked to do beyond the config: the loop's options.
+pub type PretrainOptions = LoopOptions;
 
 /// The frozen side of a run: the models and the caches of their outputs.
 pub struct Frozen {
@@ -157,15 +135,18 @@ impl Frozen {
     pub fn open(cfg: &PretrainConfig, cache_root: &Path, device: &Device) -> Result<Self> {
         let models = FrozenModels::load(&cfg.models, device)?;
         let m = &cfg.models;
-        let key = serde_json::json!({
-            "kind": "stage1-features",
-            "dinov2": models.dinov2_weights.fingerprint()?, "clip": models.clip_weights.fingerprint()?,
-            "image_size": m.image_size, "clip_size": models.clip_size, "dense": m.dense, "pos_interp": m.pos_interp,
-            "dinov2_layer": "last-block-no-final-norm",
-        });
+        let key = models.cache_key(
+            m,
+            "stage1-features",
+            &[
+                CacheKeyPart::Dinov2,
+                CacheKeyPart::DenseClip,
+                CacheKeyPart::Field("image_size", m.image_size.into()),
+                CacheKeyPart::Field("dinov2_layer", "last-block-no-final-norm".into()),
+            ],
+        )?;
         let feature_cache = FeatureCache::open(cache_root, &key)?;
-        let text_key = serde_json::json!({"kind": "clip-text", "clip": models.clip_weights.fingerprint()?,
-            "tokenizer": models.tokenizer_path.display().to_string()});
+        let text_key = models.cache_key(m, "clip-text", &[CacheKeyPart::ClipText])?;
         let text_cache = FeatureCache::open(cache_root, &text_key)?;
         Ok(Self {
             models,
@@ -640,25 +621,133 @@ fn record_validation(rec: &Recorder, step: u64, val: &[&Scene], d: &Discovery) -
     Ok(())
 }
 
-fn log_validation(
-    log: &mut MetricsLog,
-    step: u64,
-    v: &StepStats,
-    d: Option<&MetricSummary>,
-    last: bool,
-) -> Result<()> {
-    let mut j = serde_json::json!({"step": step, "val_loss": v.total, "val_l_rec": v.l_rec,
-        "val_l_sem": v.l_sem, "val_l_pen": v.l_pen, "val_usage_entropy": v.usage_entropy});
-    if let Some(d) = d {
-        j["val_fg_ari"] = serde_json::json!(d.fg_ari);
-        j["val_mbo_instance"] = serde_json::json!(d.mbo_instance);
-        j["val_mbo_class"] = serde_json::json!(d.mbo_class);
+/// Stage 1 as the shared loop runs it ([`TrainStep`]).
+struct Stage1<'a> {
+    cfg: &'a PretrainConfig,
+    frozen: &'a Frozen,
+    train_scenes: &'a [&'a Scene],
+    val_scenes: &'a [&'a Scene],
+    module: StormModule,
+    map: VarMap,
+    opt: AdamW,
+    device: &'a Device,
+}
+
+/// Stage 1's resumable stream: the slot-initialisation noise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PretrainRngs {
+    pub noise_rng: Rng,
+}
+
+/// A validation: held-out losses and, where the images have masks, discovery metrics.
+type Stage1Validation = (StepStats, Option<MetricSummary>);
+
+impl TrainStep for Stage1<'_> {
+    type Rngs = PretrainRngs;
+    type Stats = StepStats;
+    type Validation = Stage1Validation;
+    const LABEL: &'static str = "pretrain";
+
+    fn items(&self) -> usize {
+        self.train_scenes.len()
     }
-    if last {
-        j["final"] = serde_json::json!(true);
+
+    fn trained(&mut self) -> Vec<Trained<'_>> {
+        vec![Trained {
+            name: "",
+            map: &self.map,
+            opt: &mut self.opt,
+        }]
     }
-    log.write(&j)?;
-    Ok(())
+
+    fn step(
+        &mut self,
+        idx: &[usize],
+        step_no: u64,
+        lr: f64,
+        rngs: &mut PretrainRngs,
+    ) -> Result<StepStats> {
+        let cfg = self.cfg;
+        let batch = make_batch(
+            self.frozen,
+            self.train_scenes,
+            idx,
+            cfg.slots.num_slots,
+            cfg.run.seed,
+            step_no,
+            self.device,
+        )?;
+        step(
+            &self.module,
+            &mut self.opt,
+            &batch,
+            cfg,
+            lr,
+            &mut rngs.noise_rng,
+        )
+    }
+
+    fn losses(s: &StepStats) -> Vec<(&'static str, f64)> {
+        vec![
+            ("loss", s.total),
+            ("l_rec", s.l_rec),
+            ("l_sem", s.l_sem),
+            ("l_pen", s.l_pen),
+        ]
+    }
+
+    fn log_line(&self, s: &StepStats, _lr: f64) -> serde_json::Value {
+        serde_json::json!({
+            "loss": s.total, "l_rec": s.l_rec, "l_sem": s.l_sem, "l_pen": s.l_pen,
+            "usage_entropy": s.usage_entropy, "grad_norm": s.grad_norm,
+        })
+    }
+
+    fn message(s: &StepStats) -> String {
+        format!(
+            "pretrain loss {:.4} rec {:.4} sem {:.3} pen {:.3}",
+            s.total, s.l_rec, s.l_sem, s.l_pen
+        )
+    }
+
+    fn scalars(s: &StepStats) -> Vec<(&'static str, f64)> {
+        vec![
+            ("loss/total", s.total),
+            ("loss/l_rec", s.l_rec),
+            ("loss/l_sem", s.l_sem),
+            ("loss/l_pen", s.l_pen),
+        ]
+    }
+
+    fn validate(
+        &mut self,
+        step_no: u64,
+        _last: bool,
+        rec: &Recorder,
+    ) -> Result<Option<Stage1Validation>> {
+        let (cfg, frozen, val) = (self.cfg, self.frozen, self.val_scenes);
+        let Some(v) = validate_losses(&self.module, frozen, val, cfg, self.device)? else {
+            return Ok(None);
+        };
+        let d = validate_discovery(&self.module, frozen, val, cfg, self.device)?;
+        record_validation(rec, step_no, val, &d)?;
+        Ok(Some((v, d.map(|x| x.0))))
+    }
+
+    fn validation_line(v: &Stage1Validation, step_no: u64, last: bool) -> serde_json::Value {
+        let (v, d) = v;
+        let mut j = serde_json::json!({"step": step_no, "val_loss": v.total, "val_l_rec": v.l_rec,
+            "val_l_sem": v.l_sem, "val_l_pen": v.l_pen, "val_usage_entropy": v.usage_entropy});
+        if let Some(d) = d {
+            j["val_fg_ari"] = serde_json::json!(d.fg_ari);
+            j["val_mbo_instance"] = serde_json::json!(d.mbo_instance);
+            j["val_mbo_class"] = serde_json::json!(d.mbo_class);
+        }
+        if last {
+            j["final"] = serde_json::json!(true);
+        }
+        j
+    }
 }
 
 /// The result of a run.
@@ -668,7 +757,7 @@ pub struct RunSummary {
     pub last: Option<StepStats>,
     pub steps: u64,
     pub val: Option<StepStats>,
-    /// Held-out object discovery at the end.
+    /// Held-out object discovery at the last validation.
     pub discovery: Option<MetricSummary>,
 }
 
@@ -683,15 +772,13 @@ pub fn train(
     opts: &PretrainOptions,
     device: &Device,
 ) -> Result<RunSummary> {
-    // First, so that a build without rerun fails before anything is written.
-    let rec = Recorder::to_file(opts.rerun.as_deref(), "storm-pretrain")?;
     if train_scenes.is_empty() {
         return Err(err(
             "no training images (check the data folder and data.val_images)",
         ));
     }
     // Mixed precision for the steps and validation (the frozen features are already cached in
-    // f32); the config written below records the precision that actually ran.
+    // f32); the config written records the precision that actually ran.
     let mut cfg = cfg.clone();
     cfg.run.precision = crate::nn::precision::resolve_warn(cfg.run.precision);
     let _autocast = crate::nn::precision::Autocast::new(cfg.run.precision);
@@ -701,140 +788,39 @@ pub fn train(
         &cfg.slots,
         trainable(&map, Rng::stream(cfg.run.seed, "init"), device),
     )?;
-    let mut opt = new_adamw(&map, &cfg.optim)?;
-    let mut state = TrainState {
-        step: 0,
-        cursor: Cursor::default(),
+    let opt = new_adamw(&map, &cfg.optim)?;
+    let mut stage = Stage1 {
+        cfg,
+        frozen,
+        train_scenes,
+        val_scenes,
+        module,
+        map,
+        opt,
+        device,
+    };
+    let rngs = PretrainRngs {
         noise_rng: Rng::stream(cfg.run.seed, "slot-noise"),
     };
-    if opts.resume {
-        state = resume(
-            run,
-            &mut [Trained {
-                name: "",
-                map: &map,
-                opt: &mut opt,
-            }],
-            |s: &TrainState| s.step,
-            device,
-        )?;
-    }
-    run.write_config(cfg)?;
-    let mut log = MetricsLog::open(&run.metrics_path(), opts.resume.then_some(state.step))?;
-    let total = cfg.optim.steps;
-    let end = opts.stop_at.map_or(total, |s| s.min(total));
-    let bar = crate::util::progress::bar(end.saturating_sub(state.step), "pretrain");
-    if opts.quiet {
-        bar.finish_and_clear();
-    }
-    let (mut first, mut last) = (None, None);
-    let t0 = Instant::now();
-    let start = state.step;
-    let checkpoint = |state: &TrainState, opt: &mut AdamW| -> Result<()> {
-        save(
-            run,
-            state.step,
-            &[Trained {
-                name: "",
-                map: &map,
-                opt,
-            }],
-            state,
-        )
-    };
-    while state.step < end {
-        let idx = state
-            .cursor
-            .next_batch(train_scenes.len(), cfg.optim.batch_size, cfg.run.seed);
-        let batch = make_batch(
-            frozen,
-            train_scenes,
-            &idx,
-            cfg.slots.num_slots,
-            cfg.run.seed,
-            state.step,
-            device,
-        )?;
-        let lr = warmup_cosine(&cfg.optim.schedule, state.step, total);
-        let stats = step(&module, &mut opt, &batch, cfg, lr, &mut state.noise_rng)?;
-        if !stats.total.is_finite() {
-            return Err(err(format!(
-                "loss became {} at step {}: lower optim.schedule.lr",
-                stats.total,
-                state.step + 1
-            )));
-        }
-        state.step += 1;
-        first.get_or_insert(stats);
-        last = Some(stats);
-        let rate = (state.step - start) as f64 / t0.elapsed().as_secs_f64();
-        log.write(&serde_json::json!({
-            "step": state.step, "lr": lr, "loss": stats.total, "l_rec": stats.l_rec, "l_sem": stats.l_sem,
-            "l_pen": stats.l_pen, "usage_entropy": stats.usage_entropy, "grad_norm": stats.grad_norm,
-            "epoch": state.cursor.epoch, "it_per_s": rate,
-        }))?;
-        bar.set_message(format!(
-            "pretrain loss {:.4} rec {:.4} sem {:.3} pen {:.3}",
-            stats.total, stats.l_rec, stats.l_sem, stats.l_pen
-        ));
-        bar.inc(1);
-        if rec.is_enabled() {
-            for (name, v) in [
-                ("loss/total", stats.total),
-                ("loss/l_rec", stats.l_rec),
-                ("loss/l_sem", stats.l_sem),
-                ("loss/l_pen", stats.l_pen),
-            ] {
-                rec.scalar(name, state.step, v)?;
-            }
-        }
-        if state.step % cfg.run.checkpoint_every == 0 {
-            checkpoint(&state, &mut opt)?;
-        }
-        if cfg.run.validate_every > 0
-            && state.step % cfg.run.validate_every == 0
-            && state.step < end
-        {
-            if let Some(v) = validate_losses(&module, frozen, val_scenes, cfg, device)? {
-                let d = validate_discovery(&module, frozen, val_scenes, cfg, device)?;
-                record_validation(&rec, state.step, val_scenes, &d)?;
-                log_validation(&mut log, state.step, &v, d.as_ref().map(|x| &x.0), false)?;
-            }
-        }
-    }
-    bar.finish_and_clear();
-    if state.step % cfg.run.checkpoint_every != 0 || state.step == 0 {
-        checkpoint(&state, &mut opt)?;
-    }
-    let val = validate_losses(&module, frozen, val_scenes, cfg, device)?;
-    let discovery = validate_discovery(&module, frozen, val_scenes, cfg, device)?;
-    record_validation(&rec, state.step, val_scenes, &discovery)?;
-    rec.flush()?;
-    if let Some(v) = &val {
-        log_validation(
-            &mut log,
-            state.step,
-            v,
-            discovery.as_ref().map(|x| &x.0),
-            true,
-        )?;
-    }
-    let discovery = discovery.map(|x| x.0);
+    let s = fit(
+        &mut stage, run, cfg, &cfg.optim, &cfg.run, rngs, opts, device,
+    )?;
     export_module(
         &run.root,
-        &map,
+        &stage.map,
         &ModuleInfo {
             slots: cfg.slots.clone(),
             models: cfg.models.clone(),
-            step: state.step,
+            step: s.steps,
             loss: Some(cfg.loss.clone()),
             fingerprints: Some(frozen.models.fingerprints()?),
         },
     )?;
+    let (val, discovery) = s.val.map_or((None, None), |(v, d)| (Some(v), d));
     Ok(RunSummary {
-        first,
-        last,
-        steps: state.step,
+        first: s.first,
+        last: s.last,
+        steps: s.steps,
         val,
         discovery,
     })

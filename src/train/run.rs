@@ -162,3 +162,123 @@ pub fn resume<S: serde::de::DeserializeOwned>(
 pub fn new_adamw(map: &VarMap, cfg: &OptimConfig) -> Result<AdamW> {
     Ok(AdamW::new(map, cfg.adamw.clone())?)
 }
+
+/// How a command starts or continues the run in a folder.
+#[derive(Debug, Clone)]
+pub struct RunStart<C> {
+    pub config: C,
+    /// Continue from the folder's last checkpoint (else start at step 0).
+    pub resume: bool,
+    /// What to tell the user about the choice, if anything surprising.
+    pub notice: Option<String>,
+}
+
+/// The config and starting point of a run in `run`, such that a scheduler can requeue a job
+/// with the same command line. Without `--resume`: `config_file` with `identity` applied (a
+/// folder that already holds a checkpoint is refused). With `--resume`: the run's stored
+/// config; `identity` (the flags that say which run this is: visual model, demos, module...)
+/// must agree with it, and a disagreeing one is refused naming the field and both values;
+/// `config_file` is accepted and not re-read (the stored config came from it). A run killed
+/// before its first checkpoint starts again at step 0 and says so. `adjust` (flags a resumed
+/// run may change, such as the total steps) applies in every case.
+pub fn start_run<C: Serialize + serde::de::DeserializeOwned>(
+    run: &RunDir,
+    resume: bool,
+    config_file: Option<&std::path::Path>,
+    identity: impl Fn(&mut C),
+    adjust: impl Fn(&mut C),
+) -> Result<RunStart<C>> {
+    let from_file = |path: &std::path::Path| -> Result<C> {
+        let mut c: C = crate::util::config::load_toml(path)?;
+        identity(&mut c);
+        Ok(c)
+    };
+    let has_checkpoint = run.latest().is_ok();
+    let root = run.root.display();
+    let mut start = match (resume, has_checkpoint, config_file) {
+        (false, true, _) => {
+            return Err(Error::Invalid(format!(
+                "{root} already holds a run; pass --resume to continue it or choose another --out"
+            )))
+        }
+        (false, false, None) => {
+            return Err(Error::Invalid(
+                "--config is required unless --resume is given".into(),
+            ))
+        }
+        (false, false, Some(path)) => RunStart {
+            config: from_file(path)?,
+            resume: false,
+            notice: None,
+        },
+        (true, true, _) => {
+            let stored: C = run.read_config()?;
+            let mut flagged: C = run.read_config()?;
+            identity(&mut flagged);
+            let (a, b) = (
+                serde_json::to_value(&stored)?,
+                serde_json::to_value(&flagged)?,
+            );
+            if let Some((field, was, now)) = first_difference(&a, &b, "") {
+                return Err(Error::Invalid(format!(
+                    "--resume: {} has {field} = {was}, the command line says {now}: resume with the run's own value or start another --out",
+                    run.config_path().display()
+                )));
+            }
+            RunStart {
+                config: stored,
+                resume: true,
+                notice: None,
+            }
+        }
+        (true, false, file) => {
+            let config = match file {
+                Some(path) => from_file(path)?,
+                None if run.config_path().is_file() => {
+                    let mut c: C = run.read_config()?;
+                    identity(&mut c);
+                    c
+                }
+                None => {
+                    return Err(Error::Invalid(format!(
+                        "--resume: no run to resume in {root} (no checkpoint, no config.toml); start one with --config FILE"
+                    )))
+                }
+            };
+            RunStart {
+                config,
+                resume: false,
+                notice: Some(format!(
+                    "--resume: {root} has no checkpoint yet; starting from step 0"
+                )),
+            }
+        }
+    };
+    adjust(&mut start.config);
+    Ok(start)
+}
+
+/// The first field (dotted path) where `b` differs from `a`, with both values.
+fn first_difference(
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+    path: &str,
+) -> Option<(String, String, String)> {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            keys.into_iter().find_map(|k| {
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                let null = Value::Null;
+                first_difference(x.get(k).unwrap_or(&null), y.get(k).unwrap_or(&null), &p)
+            })
+        }
+        _ if a == b => None,
+        _ => Some((path.to_string(), a.to_string(), b.to_string())),
+    }
+}
