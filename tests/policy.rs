@@ -272,22 +272,78 @@ fn train_policy_with(cfg: &Path, out: &Path, demos: &Path, extra: &[&str]) -> St
 }
 
 /// `train-policy` with `args` on the few demos into ROOT/a, and into ROOT/b stopped after step 3
-/// then resumed from that checkpoint (`run.checkpoint_every` is 500: the stop writes one).
+/// then resumed from that checkpoint (`run.checkpoint_every` is 500: the stop writes one) as a
+/// scheduler requeues a job: the same command line plus `--resume`.
 fn straight_and_resumed(root: &Path, args: &[&str]) -> (PathBuf, PathBuf) {
     let (a, b) = (root.join("a"), root.join("b"));
     train_policy(&a, demos_few(), args);
     let mut first = args.to_vec();
     first.extend(["--stop-at", "3"]);
     train_policy(&b, demos_few(), &first);
+    let mut again = args.to_vec();
+    again.push("--resume");
+    train_policy(&b, demos_few(), &again);
+    (a, b)
+}
+
+#[test]
+fn a_requeued_command_line_resumes_and_a_disagreeing_flag_or_a_missing_checkpoint_is_said() {
+    let root = tmp_dir("policy-requeue");
+    let run_dir = root.join("run");
+    train_policy(&run_dir, demos_few(), &["--visual", "none", "--steps", "2"]);
+    // A flag that disagrees with the run's config is refused, naming the field and both values.
+    let cfg = cpu_config();
     let (ok, _, err) = storm(&[
         "train-policy",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--demos",
+        demos_few().to_str().unwrap(),
+        "--visual",
+        "state",
         "--out",
-        b.to_str().unwrap(),
+        run_dir.to_str().unwrap(),
+        "--resume",
+        "--quiet",
+    ]);
+    assert!(!ok, "a disagreeing --visual resumed");
+    assert!(
+        err.contains("policy.visual") && err.contains("\"none\"") && err.contains("\"state\""),
+        "{err}"
+    );
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    // Killed before its first checkpoint: --resume starts at step 0, says so, and trains as a
+    // fresh run does.
+    let fresh = root.join("fresh");
+    train_policy(&fresh, demos_few(), &["--visual", "none", "--steps", "2"]);
+    std::fs::remove_dir_all(fresh.join("ckpt")).unwrap();
+    std::fs::remove_file(fresh.join("policy.safetensors")).unwrap();
+    let (ok, _, err) = storm(&[
+        "--threads",
+        "1",
+        "train-policy",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--demos",
+        demos_few().to_str().unwrap(),
+        "--visual",
+        "none",
+        "--steps",
+        "2",
+        "--out",
+        fresh.to_str().unwrap(),
         "--resume",
         "--quiet",
     ]);
     assert!(ok, "{err}");
-    (a, b)
+    assert!(err.contains("starting from step 0"), "{err}");
+    let wa =
+        candle_core::safetensors::load(run_dir.join("policy.safetensors"), &Device::Cpu).unwrap();
+    let wb =
+        candle_core::safetensors::load(fresh.join("policy.safetensors"), &Device::Cpu).unwrap();
+    for (k, t) in &wa {
+        common::assert_close(t, &wb[k], 0.0, k);
+    }
 }
 
 #[test]
@@ -976,4 +1032,137 @@ fn a_dense_model_and_a_slot_model_share_the_frame_cache_in_either_order() {
         slots.features.as_ref().unwrap(),
     );
     assert_eq!(diff, 0.0, "both read the same cached DINOv2 tokens");
+}
+
+/// The one token path: for every visual model, the policy inputs that training computes for a
+/// window of demo frames and the ones the exported policy computes acting on the same frames are
+/// bit for bit the same (tokens, proprioception, task).
+#[test]
+fn training_and_acting_give_the_policy_bit_identical_inputs_for_every_visual_model() {
+    use storm::checkpoint::RunDir;
+    use storm::data::episodes::{EpisodeStore, Frame, Image};
+    use storm::policy::rollout::LearnedPolicy;
+    use storm::policy::visual::VisualKind;
+    use storm::policy::{Observation, Policy};
+    use storm::train::policy::{
+        load_demos, resolve_models, train, PolicyTrainConfig, PolicyTrainOptions, Trainer,
+    };
+    use storm::util::rng::Rng;
+
+    std::env::set_current_dir(repo()).unwrap();
+    let root = tmp_dir("policy-one-token-path");
+    let dino = pretrained("dinosaur-tokens", "configs/pretrain-dinosaur-cpu.toml", "4");
+    let dev = Device::Cpu;
+    let store = EpisodeStore::open(demos_few()).unwrap();
+    let ep = store.load(0).unwrap();
+    let seed = 7;
+    let kinds = [
+        VisualKind::None,
+        VisualKind::State,
+        VisualKind::Dinov2,
+        VisualKind::Dinov2Ft,
+        VisualKind::Storm,
+        VisualKind::StormFrozen,
+        VisualKind::Dinosaur,
+        VisualKind::SlotsScratch,
+    ];
+    for vk in kinds {
+        let mut cfg: PolicyTrainConfig = storm::util::config::load_toml(&cpu_config()).unwrap();
+        cfg.policy.visual = vk;
+        cfg.optim.steps = 2;
+        cfg.module = match vk {
+            VisualKind::Storm | VisualKind::StormFrozen => Some(module().to_path_buf()),
+            VisualKind::Dinosaur => Some(dino.clone()),
+            _ => None,
+        };
+        let opts = PolicyTrainOptions {
+            quiet: true,
+            ..Default::default()
+        };
+        let (models, mc, m) = resolve_models(&cfg, &opts, &dev).unwrap();
+        let cache = root.join("cache");
+        let demos = load_demos(demos_few(), &cfg, &models, &mc, &cache, &dev, true).unwrap();
+        let nouns: BTreeMap<String, Vec<String>> = demos
+            .episodes
+            .iter()
+            .map(|e| (e.1.clone(), vec!["drawer".into(), "robot arm".into()]))
+            .collect();
+        let mut t = Trainer::new(&cfg, &demos, &models, &mc, m, &nouns, &dev).unwrap();
+        let out = root.join(vk.to_string());
+        train(&mut t, &demos, &models, &RunDir::new(&out), &opts).unwrap();
+
+        let mut policy = LearnedPolicy::load(&out, &dev).unwrap();
+        let camera = policy.info().camera.clone();
+        let instruction = demos.episodes[0].1.clone();
+        policy.reset(&instruction, seed).unwrap();
+        let images = ep.images(&camera).unwrap();
+        let (_, h, w, _) = images.dims4().unwrap();
+        let proprio: Vec<Vec<f32>> = ep.proprio().unwrap().to_vec2().unwrap();
+        let state: Vec<Vec<f64>> = ep
+            .tensor("observation.environment_state")
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        // Queries at steps 0 and n_action_steps: the first window (frame 0 standing in for the
+        // history) and a full one. A model that samples its initial slots (DINOSAUR's shared
+        // Gaussian) draws a stream per call, so only its first query is compared with one draw.
+        let n = policy.info().policy.n_action_steps;
+        let queries: &[usize] = if vk == VisualKind::Dinosaur {
+            &[0]
+        } else {
+            &[0, n]
+        };
+        for k in 0..=*queries.last().unwrap() {
+            let obs = Observation {
+                frame: Frame {
+                    images: vec![Image {
+                        camera: camera.clone(),
+                        height: h,
+                        width: w,
+                        rgb: images
+                            .get(k)
+                            .unwrap()
+                            .flatten_all()
+                            .unwrap()
+                            .to_vec1()
+                            .unwrap(),
+                    }],
+                    proprio: proprio[k].clone(),
+                    state: state[k].clone(),
+                    sim_state: vec![],
+                },
+                instruction: instruction.as_str().into(),
+            };
+            policy.act(&obs).unwrap();
+            if !queries.contains(&k) {
+                continue;
+            }
+            let acting = policy.last_input.clone().expect("a query at this step");
+            let batch = t.batch(&demos, &[demos.index.start(0) + k]).unwrap();
+            let mut noise = Rng::stream(seed, "policy-slot-noise");
+            let (training, _) = t.inputs(&demos, &batch, 2, &mut noise).unwrap();
+            // dinov2-ft trains DINOv2 on the batch's frames together, and candle's gemm rounds
+            // some products differently in a batch than for one frame (measured: 64 patches,
+            // k = 588); every other model reads per-frame features and is compared exactly.
+            let tol = if vk == VisualKind::Dinov2Ft {
+                1e-4
+            } else {
+                0.0
+            };
+            let same = |a: &Tensor, b: &Tensor, what: &str| {
+                assert_eq!(a.dims(), b.dims(), "{vk} step {k}: {what} shape");
+                let d = common::max_abs_diff(a, b);
+                assert!(d <= tol, "{vk} step {k}: {what} differ by {d}");
+            };
+            same(&acting.proprio, &training.proprio, "proprioception");
+            same(&acting.task, &training.task, "task embedding");
+            match (&acting.visual, &training.visual) {
+                (None, None) => assert_eq!(vk, VisualKind::None),
+                (Some(a), Some(b)) => same(a, b, "visual tokens"),
+                _ => panic!("{vk} step {k}: one path has visual tokens, the other not"),
+            }
+        }
+    }
 }

@@ -9,6 +9,7 @@ use candle_core::Device;
 use crate::checkpoint::RunDir;
 use crate::data::{Dataset, Format};
 use crate::train::pretrain::{self, DatasetFormat, Frozen, PretrainConfig, PretrainOptions, Scene};
+use crate::train::run::start_run;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -64,32 +65,26 @@ pub fn open_dataset(
 
 pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Result<()> {
     let run_dir = RunDir::new(&args.out);
-    let mut cfg: PretrainConfig = if args.resume {
-        if !run_dir.config_path().is_file() {
-            bail!(
-                "--resume: no run to resume in {} (it has no config.toml); start one with --config FILE",
-                args.out.display()
-            );
+    let adjust = |c: &mut PretrainConfig| {
+        if let Some(s) = args.steps {
+            c.optim.steps = s;
         }
-        run_dir.read_config()?
-    } else {
-        let Some(path) = &args.config else {
-            bail!("--config is required unless --resume is given")
-        };
-        if run_dir.latest().is_ok() {
-            bail!(
-                "{} already holds a run; pass --resume to continue it or choose another --out",
-                args.out.display()
-            );
+        if let Some(p) = args.precision.precision {
+            c.run.precision = p;
         }
-        crate::util::config::load_toml(path)?
     };
-    if let Some(s) = args.steps {
-        cfg.optim.steps = s;
+    let start = start_run(
+        &run_dir,
+        args.resume,
+        args.config.as_deref(),
+        |_| {},
+        adjust,
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    if let Some(n) = &start.notice {
+        eprintln!("pretrain: {n}");
     }
-    if let Some(p) = args.precision.precision {
-        cfg.run.precision = p;
-    }
+    let mut cfg = start.config;
     cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
     // Printed before the minutes of model loading and feature caching, so a log shows at once
     // what is running (stderr: stdout carries only the result).
@@ -101,7 +96,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
             data_list(&args.data),
             format!("{:?}", cfg.data.format).to_lowercase(),
             args.out.display(),
-            if args.resume { ", resuming" } else { "" }
+            if start.resume { ", resuming" } else { "" }
         );
     }
     let (frozen, _, train, val) = open_and_cache(&cfg, &args.data, device, venv, args.quiet)?;
@@ -112,7 +107,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         .resolve_slots(&mut cfg.slots)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let opts = PretrainOptions {
-        resume: args.resume,
+        resume: start.resume,
         stop_at: args.stop_at,
         quiet: args.quiet,
         rerun: args.rerun.clone(),

@@ -1,6 +1,5 @@
 //! `storm train-policy`: stage 2 (paper §III-C) on a demonstration folder, resumable.
 
-use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
@@ -11,7 +10,8 @@ use super::pretrain::default_cache_dir;
 use crate::checkpoint::RunDir;
 use crate::envs::{nouns, python};
 use crate::policy::visual::VisualKind;
-use crate::train::policy::{self, PolicyTrainConfig, PolicyTrainOptions, Trainer};
+use crate::train::policy::{self, PolicyTrainConfig, PolicyTrainOptions};
+use crate::train::run::start_run;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -67,25 +67,9 @@ fn absolute(p: &std::path::Path) -> PathBuf {
 
 pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Result<()> {
     let run_dir = RunDir::new(&args.out);
-    let mut cfg: PolicyTrainConfig = if args.resume {
-        if run_dir.latest().is_err() {
-            bail!(
-                "{}: no run to resume here (no checkpoint)",
-                args.out.display()
-            );
-        }
-        run_dir.read_config()?
-    } else {
-        let Some(path) = &args.config else {
-            bail!("--config is required unless --resume is given")
-        };
-        if run_dir.latest().is_ok() {
-            bail!(
-                "{} already holds a run; pass --resume to continue it or choose another --out",
-                args.out.display()
-            );
-        }
-        let mut c: PolicyTrainConfig = crate::util::config::load_toml(path)?;
+    // A requeued job repeats its command line: with --resume these flags must agree with the
+    // run's config (start_run names the one that does not).
+    let identity = |c: &mut PolicyTrainConfig| {
         if let Some(v) = args.visual {
             c.policy.visual = v;
         }
@@ -98,65 +82,52 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         if let Some(n) = args.val_episodes {
             c.val_episodes = n;
         }
-        c
     };
-    if args.resume
-        && (args.visual.is_some()
-            || args.module.is_some()
-            || args.demos.is_some()
-            || args.val_episodes.is_some())
-    {
-        bail!(
-            "--resume continues the run as configured in {}: drop --visual, --module, --demos and --val-episodes",
-            run_dir.config_path().display()
-        );
+    let adjust = |c: &mut PolicyTrainConfig| {
+        if let Some(s) = args.steps {
+            c.optim.steps = s;
+        }
+        if let Some(p) = args.precision.precision {
+            c.run.precision = p;
+        }
+    };
+    let start = start_run(
+        &run_dir,
+        args.resume,
+        args.config.as_deref(),
+        identity,
+        adjust,
+    )?;
+    if let Some(n) = &start.notice {
+        eprintln!("train-policy: {n}");
     }
-    if let Some(s) = args.steps {
-        cfg.optim.steps = s;
-    }
-    if let Some(p) = args.precision.precision {
-        cfg.run.precision = p;
-    }
+    let cfg = start.config;
     cfg.validate()?;
     let Some(demos_dir) = cfg.demos.clone() else {
         bail!("--demos DIR is required (the demonstrations to imitate)");
     };
     let opts = PolicyTrainOptions {
-        resume: args.resume,
+        resume: start.resume,
         stop_at: args.stop_at,
         quiet: args.quiet,
         rerun: args.rerun.clone(),
         backbones: args.backbones.overrides(),
     };
-    let (models, models_cfg, module) = policy::resolve_models(&cfg, &opts, device)?;
     let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
-    let demos = policy::load_demos(
-        &demos_dir,
-        &cfg,
-        &models,
-        &models_cfg,
-        &cache_root,
-        device,
-        args.quiet,
-    )?;
     // The nouns that condition the slots: spaCy over each instruction, plus "robot arm".
     python::start(venv)?;
-    let mut noun_map = BTreeMap::new();
-    for (_, instr, _) in &demos.episodes {
-        if !noun_map.contains_key(instr) {
-            noun_map.insert(instr.clone(), nouns::nouns(instr)?);
-        }
-    }
-    let mut trainer = Trainer::new(
+    let nouns_of = |instruction: &str| {
+        nouns::nouns(instruction).map_err(|e| crate::pipeline::Error::Other(Box::new(e)))
+    };
+    let (trainer, s) = policy::fit_policy(
         &cfg,
-        &demos,
-        &models,
-        &models_cfg,
-        module,
-        &noun_map,
+        &demos_dir,
+        &run_dir,
+        &opts,
+        &cache_root,
+        nouns_of,
         device,
     )?;
-    let s = policy::train(&mut trainer, &demos, &models, &run_dir, &opts)?;
     println!(
         "train-policy ({}): {} steps on {} episodes ({} windows), run in {}",
         cfg.policy.visual,
