@@ -1,4 +1,4 @@
-//! Run directories and checkpoints, written atomically so that a crash never leaves a
+//! Level 1: run directories and checkpoints, written atomically so that a crash never leaves a
 //! checkpoint that looks complete but is not.
 //!
 //! ```text

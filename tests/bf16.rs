@@ -52,11 +52,7 @@ fn bf16_available() -> bool {
     match precision::bf16_unavailable() {
         None => true,
         Some(why) => {
-            assert!(
-                std::env::var_os("STORM_REQUIRE_BF16").is_none(),
-                "STORM_REQUIRE_BF16 is set but bf16 cannot run: {why}"
-            );
-            eprintln!("skipped: {why}");
+            common::skip("STORM_REQUIRE_BF16", &format!("bf16 cannot run: {why}"));
             false
         }
     }

@@ -3,22 +3,51 @@
 
 use std::path::Path;
 
-/// (folder, folders it may import besides itself and `util`).
+/// (folder, its level, folders it may import besides itself and `util`). Each import points to
+/// a lower level, and each module's documentation opens with its level (`//! Level N: ...`).
 #[rustfmt::skip]
-const RULES: &[(&str, &[&str])] = &[
-    ("util", &[]),
-    ("nn", &[]),
-    ("data", &[]),
-    ("checkpoint", &[]),
-    ("viz", &[]),
-    ("backbones", &["nn"]),
-    ("slots", &["nn"]),
-    ("envs", &["data"]),
-    ("pipeline", &["nn", "data", "checkpoint", "backbones", "slots"]),
-    ("policy", &["nn", "data", "checkpoint", "slots", "backbones", "pipeline", "envs"]),
-    ("eval", &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "envs", "viz"]),
-    ("train", &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "eval", "viz"]),
+const RULES: &[(&str, u8, &[&str])] = &[
+    ("util", 0, &[]),
+    ("nn", 1, &[]),
+    ("data", 1, &[]),
+    ("checkpoint", 1, &[]),
+    ("viz", 1, &[]),
+    ("backbones", 2, &["nn"]),
+    ("slots", 2, &["nn"]),
+    ("envs", 2, &["data"]),
+    ("pipeline", 3, &["nn", "data", "checkpoint", "backbones", "slots"]),
+    ("policy", 4, &["nn", "data", "checkpoint", "slots", "backbones", "pipeline", "envs"]),
+    ("eval", 5, &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "envs", "viz"]),
+    ("train", 6, &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "eval", "viz"]),
+    ("cli", 7, &[]),
 ];
+
+#[test]
+fn every_module_says_its_level_and_imports_only_lower_levels() {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let level = |m: &str| RULES.iter().find(|r| r.0 == m).map(|r| r.1);
+    for (folder, lvl, allowed) in RULES {
+        for a in *allowed {
+            let l = level(a).unwrap_or_else(|| panic!("{folder} may import unknown module {a}"));
+            assert!(
+                l < *lvl,
+                "{folder} (level {lvl}) may import {a} (level {l}): not lower"
+            );
+        }
+        let doc = if src.join(folder).is_dir() {
+            src.join(folder).join("mod.rs")
+        } else {
+            src.join(format!("{folder}.rs"))
+        };
+        let text = std::fs::read_to_string(&doc).unwrap();
+        let first = text.lines().next().unwrap_or("");
+        assert!(
+            first.starts_with(&format!("//! Level {lvl}:")),
+            "{}: its first line should say `//! Level {lvl}: ...`, it says {first:?}",
+            doc.display()
+        );
+    }
+}
 
 fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
     for e in std::fs::read_dir(dir).unwrap().flatten() {
@@ -35,7 +64,10 @@ fn rust_files(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
 fn imports_point_one_way() {
     let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
     let mut violations = Vec::new();
-    for (folder, allowed) in RULES {
+    for (folder, _, allowed) in RULES {
+        if *folder == "cli" {
+            continue;
+        }
         let dir = src.join(folder);
         let single = src.join(format!("{folder}.rs"));
         let mut files = Vec::new();

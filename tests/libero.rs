@@ -25,14 +25,12 @@ fn venv() -> Option<PathBuf> {
     if v.join("pyvenv.cfg").is_file() {
         return Some(v);
     }
-    assert!(
-        std::env::var_os("STORM_REQUIRE_LIBERO").is_none(),
-        "STORM_REQUIRE_LIBERO is set but {} is not a venv; run scripts/setup-libero.sh",
-        v.display()
-    );
-    eprintln!(
-        "skipped: no LIBERO venv at {} (scripts/setup-libero.sh)",
-        v.display()
+    common::skip(
+        "STORM_REQUIRE_LIBERO",
+        &format!(
+            "no LIBERO venv at {} (scripts/setup-libero.sh)",
+            v.display()
+        ),
     );
     None
 }

@@ -1,4 +1,4 @@
-//! Level 6: the command line. One file per subcommand; each parses, resolves, calls the library,
+//! Level 7: the command line. One file per subcommand; each parses, resolves, calls the library,
 //! and writes its outputs atomically. The only users of clap and anyhow.
 
 mod bench;

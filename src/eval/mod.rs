@@ -1,4 +1,4 @@
-//! Level 4: evaluation. Two halves:
+//! Level 5: evaluation. Two halves:
 //!
 //! **Manipulation (paper §IV-B, Tables II–IV):** success rates of a [`crate::policy::Policy`]
 //! over seeded episodes, in distribution and under visual shifts (`storm eval`, `storm report`).

@@ -69,3 +69,15 @@ pub fn read_jsonl(path: &std::path::Path) -> Vec<serde_json::Value> {
         .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{}: {e}: {l}", path.display())))
         .collect()
 }
+
+/// A suite that cannot run on this machine (`why`): it fails when the variable `require` is set,
+/// as CI sets the `STORM_REQUIRE_*` variables (scripts/test.sh), so that nothing skips in CI
+/// unseen; elsewhere it says it is skipped.
+#[allow(dead_code)]
+pub fn skip(require: &str, why: &str) {
+    assert!(
+        std::env::var_os(require).is_none(),
+        "{require} is set but this suite cannot run: {why}"
+    );
+    eprintln!("skipped: {why}");
+}
