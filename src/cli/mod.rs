@@ -144,30 +144,50 @@ pub enum Command {
     Doctor(doctor::Args),
 }
 
-/// What the binary prints for a failed command: `error: ...` and each cause not already part of
-/// the message (a typed error that quotes its OS error would otherwise show it twice); with
-/// `verbose`, the Python traceback behind it too.
+/// What the binary prints for a failed command: one line, `error: ...` followed by each cause
+/// not already part of the message (a typed error that quotes its OS error would otherwise show
+/// it twice), joined with `: `. A message of several lines (candle's `Context` puts each layer on
+/// its own line) is folded onto that line. With `verbose`, the full messages (and a backtrace,
+/// where candle captured one) and the Python traceback behind the error follow.
 pub fn error_report(e: &anyhow::Error, verbose: bool) -> String {
-    let top = e.to_string();
-    let mut out = format!("error: {top}\n");
-    let mut shown = top;
-    for cause in e.chain().skip(1) {
-        let c = cause.to_string();
-        if shown.contains(&c) {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let c = one_line(&cause.to_string());
+        if c.is_empty() || line.contains(&c) {
             continue;
         }
-        out.push_str(&format!("  caused by: {c}\n"));
-        shown.push_str(&c);
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&c);
     }
-    let traceback = e
-        .chain()
-        .find_map(|c| c.downcast_ref::<crate::envs::EnvError>())
-        .and_then(|env| env.traceback());
-    if let (true, Some(tb)) = (verbose, traceback) {
-        out.push_str(tb);
-        out.push('\n');
+    let mut out = format!("error: {line}\n");
+    if verbose {
+        for (i, cause) in e.chain().enumerate() {
+            let text = cause.to_string();
+            if text.contains('\n') {
+                out.push_str(&format!("[{i}] {text}\n"));
+            }
+        }
+        let traceback = e
+            .chain()
+            .find_map(|c| c.downcast_ref::<crate::envs::EnvError>())
+            .and_then(|env| env.traceback());
+        if let Some(tb) = traceback {
+            out.push_str(tb);
+            out.push('\n');
+        }
     }
     out
+}
+
+/// `text` on one line: its non-blank lines, trimmed, joined with `: `.
+fn one_line(text: &str) -> String {
+    text.lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect::<Vec<_>>()
+        .join(": ")
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {

@@ -38,6 +38,9 @@
 //! `__metadata__["storm.frames"]` (`{"X": [T, H, W, 3]}`); [`EpisodeStore::load`] decodes them, so
 //! readers see `X` as in v1. MetaWorld renders shrink 2.5 × this way (README). v1 files
 //! (raw frames) still read, and a v1 dataset that is extended stays v1.
+//!
+//! Format v3 adds each file's checksums to its header (`storm.crc32`, below), checked whenever an
+//! episode is loaded or inspected; v1 and v2 datasets read unchecked.
 
 use std::collections::{BTreeMap, HashMap};
 use std::io::Read;
@@ -49,12 +52,35 @@ use serde::{Deserialize, Serialize};
 use crate::util::fs::atomic_write;
 
 pub const FORMAT: &str = "storm-episodes";
-/// 2: frames PNG-compressed (module doc); 1: raw frames.
-pub const FORMAT_VERSION: u32 = 2;
+/// 3: every file carries its checksums ([`SUMS_KEY`]); 2: frames PNG-compressed (module doc);
+/// 1: raw frames.
+pub const FORMAT_VERSION: u32 = 3;
 /// The header key naming the compressed frame tensors and their shapes.
 const FRAMES_KEY: &str = "storm.frames";
 /// The header key of an episode's entity table.
 pub const MASKS_KEY: &str = "storm.masks";
+/// The header key of the tensors' CRC-32s (`{"action": 3735928559, ...}`), checked on load, so a
+/// file damaged after it was written is named instead of read as numbers. Every file of a v3
+/// dataset must have it (a damaged key name is damage too); older datasets read unchecked.
+const SUMS_KEY: &str = "storm.crc32";
+/// The entry of [`SUMS_KEY`] that covers the header's other metadata (task, instruction, entity
+/// table): a changed letter there is as wrong as a changed number in a tensor.
+const METADATA_SUM: &str = "__metadata__";
+
+/// CRC-32 of a header's metadata values but the checksums themselves, in key order.
+fn metadata_crc(metadata: &HashMap<String, String>) -> u32 {
+    let sorted: BTreeMap<&String, &String> = metadata.iter().collect();
+    let mut bytes = Vec::new();
+    for (k, v) in sorted {
+        if k != SUMS_KEY {
+            for part in [k.as_bytes(), v.as_bytes()] {
+                bytes.extend_from_slice(part);
+                bytes.push(0);
+            }
+        }
+    }
+    crate::util::checksum::crc32(&bytes)
+}
 
 /// One camera image, upright RGB, row-major `(height, width, 3)`.
 #[derive(Debug, Clone, PartialEq)]
@@ -105,6 +131,8 @@ pub enum EpisodeError {
         path: PathBuf,
         source: super::frames::FramesError,
     },
+    #[error("{path}: damaged episode file: {message}")]
+    Damaged { path: PathBuf, message: String },
 }
 
 /// `meta/info.json`: what every episode of the dataset shares.
@@ -488,6 +516,66 @@ fn push_u8_frames<'a>(
     Ok(())
 }
 
+/// Check an episode file's bytes: its safetensors header must account for exactly its length
+/// (a truncated copy does not), and each tensor must match its CRC-32 in the header.
+fn verify(path: &Path, bytes: &[u8], format_version: u32) -> Result<(), EpisodeError> {
+    let damaged = |message: String| EpisodeError::Damaged {
+        path: path.into(),
+        message,
+    };
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| {
+        damaged(match e {
+            safetensors::SafeTensorError::MetadataIncompleteBuffer
+            | safetensors::SafeTensorError::InvalidHeaderLength
+            | safetensors::SafeTensorError::HeaderTooSmall => format!(
+                "its {} bytes do not hold what its header lists (truncated?)",
+                bytes.len()
+            ),
+            e => format!("not a safetensors file ({e})"),
+        })
+    })?;
+    let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
+        .map_err(|e| damaged(format!("safetensors header: {e}")))?;
+    let Some(sums) = header.metadata().as_ref().and_then(|m| m.get(SUMS_KEY)) else {
+        if format_version >= 3 {
+            return Err(damaged(format!("no {SUMS_KEY} in its header")));
+        }
+        static NOTED: std::sync::Once = std::sync::Once::new();
+        NOTED.call_once(|| {
+            eprintln!(
+                "note: {} has no checksums (written by an older storm): episodes of its dataset are read unchecked",
+                path.display()
+            )
+        });
+        return Ok(());
+    };
+    let sums: BTreeMap<String, u32> =
+        serde_json::from_str(sums).map_err(|e| damaged(format!("{SUMS_KEY}: {e}")))?;
+    for (name, want) in sums {
+        if name == METADATA_SUM {
+            let got = header.metadata().as_ref().map_or(0, metadata_crc);
+            if got != want {
+                return Err(damaged(format!(
+                    "its header metadata has checksum {got:08x}, expected {want:08x} (corrupted)"
+                )));
+            }
+            continue;
+        }
+        let view = st.tensor(&name).map_err(|_| {
+            damaged(format!(
+                "tensor `{name}` is listed in {SUMS_KEY} but missing"
+            ))
+        })?;
+        let got = crate::util::checksum::crc32(view.data());
+        if got != want {
+            return Err(damaged(format!(
+                "tensor `{name}` has checksum {got:08x}, expected {want:08x} (corrupted)"
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// Decode every tensor the header's `storm.frames` map names back into `tensors` (module doc).
 fn restore_frames(
     path: &Path,
@@ -740,6 +828,14 @@ impl EpisodeWriter {
                 serde_json::to_string(e).expect("entities serialise"),
             );
         }
+        let mut sums: BTreeMap<&str, u32> = tensors
+            .iter()
+            .map(|(name, raw)| (name.as_str(), crate::util::checksum::crc32(&raw.data)))
+            .collect();
+        let meta_sum = metadata_crc(&header);
+        sums.insert(METADATA_SUM, meta_sum);
+        let sums = json(&sums);
+        header.insert(SUMS_KEY.to_string(), sums);
         let bytes = safetensors::tensor::serialize(tensors, Some(header)).map_err(|e| {
             EpisodeError::Format {
                 path: path.clone(),
@@ -1097,6 +1193,19 @@ impl EpisodeStore {
         self.entries.get(i).map(|e| self.root.join(&e.file))
     }
 
+    /// Check episode `i`'s file against its checksums without decoding it.
+    pub fn verify(&self, i: usize) -> Result<(), EpisodeError> {
+        let path = self.path(i).ok_or_else(|| EpisodeError::Format {
+            path: self.root.clone(),
+            message: format!("episode {i} of {}", self.entries.len()),
+        })?;
+        let bytes = std::fs::read(&path).map_err(|source| EpisodeError::Io {
+            path: path.clone(),
+            source,
+        })?;
+        verify(&path, &bytes, self.info.format_version)
+    }
+
     /// Load episode `i` (index order) onto the CPU.
     pub fn load(&self, i: usize) -> Result<Episode, EpisodeError> {
         let e = self.entries.get(i).ok_or_else(|| EpisodeError::Format {
@@ -1108,6 +1217,7 @@ impl EpisodeStore {
             path: path.clone(),
             source,
         })?;
+        verify(&path, &bytes, self.info.format_version)?;
         let mut tensors =
             candle_core::safetensors::load_buffer(&bytes, &Device::Cpu).map_err(|source| {
                 EpisodeError::Tensor {
@@ -1124,9 +1234,14 @@ impl EpisodeStore {
 }
 
 /// A human-readable summary of a dataset folder (`storm data inspect --format episodes`).
+/// Every episode's bytes are checked against its checksums first (a damaged file is the error),
+/// so that inspecting a dataset is also how to check a copy of it.
 pub fn summarize(root: &Path) -> Result<String, EpisodeError> {
     use std::fmt::Write;
     let store = EpisodeStore::open(root)?;
+    for i in 0..store.len() {
+        store.verify(i)?;
+    }
     let info = &store.info;
     let mut out = String::new();
     let total_frames: usize = store.entries.iter().map(|e| e.meta.length).sum();
@@ -1270,6 +1385,55 @@ mod tests {
         plain.push(&frame(0), &[0.0; 4], 0.0, true).unwrap();
         let e = w.write(&plain, meta(1)).unwrap_err().to_string();
         assert!(e.contains("records instance masks"), "{e}");
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn a_damaged_or_truncated_episode_is_named_not_read() {
+        let root = std::env::temp_dir().join(format!("storm-episodes-dmg-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let w = EpisodeWriter::create_or_open(&root, info()).unwrap();
+        let mut b = EpisodeBuffer::new();
+        for t in 0..3 {
+            b.push(&frame(t), &[t as f32, 0.0, 0.0, 1.0], 0.5, t == 2)
+                .unwrap();
+        }
+        let path = w.write(&b, meta(0)).unwrap();
+        let good = std::fs::read(&path).unwrap();
+        // One bit of the last tensor's data (`timestamp` sorts last among equal alignments, but
+        // whichever it is, its checksum names it).
+        let mut bad = good.clone();
+        let n = bad.len();
+        bad[n - 1] ^= 0x01;
+        std::fs::write(&path, &bad).unwrap();
+        let store = EpisodeStore::open(&root).unwrap();
+        let e = store.load(0).unwrap_err().to_string();
+        assert!(
+            e.contains("episode_000000.safetensors")
+                && e.contains("tensor `")
+                && e.contains("corrupted"),
+            "{e}"
+        );
+        std::fs::write(&path, &good[..good.len() - 10]).unwrap();
+        let e = EpisodeStore::open(&root)
+            .unwrap()
+            .load(0)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("damaged episode file") && e.contains("truncated"),
+            "{e}"
+        );
+        std::fs::write(&path, &good).unwrap();
+        assert_eq!(
+            EpisodeStore::open(&root)
+                .unwrap()
+                .load(0)
+                .unwrap()
+                .meta
+                .length,
+            3
+        );
         std::fs::remove_dir_all(&root).unwrap();
     }
 

@@ -6,7 +6,12 @@
 //! - `episodes.jsonl`: one [`EpisodeRecord`] per finished attempt, appended as it finishes
 //!   (`MetricsLog`), so an interrupted evaluation loses at most the episodes in flight. A resumed
 //!   run skips every episode that succeeded or failed normally, and every episode whose attempts
-//!   are used up; a line torn by a kill is dropped on open.
+//!   are used up; a line torn by a kill is dropped on open. Each line ends with a `crc32` field,
+//!   the CRC-32 of the line as it reads without it: parsing alone catches a torn line, but not a
+//!   digit changed on disk, which would silently change a success rate. Lines written before the
+//!   field existed read unchecked. The process appending holds `.lock`, so a second evaluation
+//!   started on the same folder is refused with the first one's pid instead of playing the same
+//!   episodes twice.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -351,17 +356,56 @@ pub fn read_records(dir: &Path) -> Result<(Vec<EpisodeRecord>, bool), EvalError>
         if line.trim().is_empty() {
             continue;
         }
-        out.push(serde_json::from_str(line).map_err(|e| EvalError::File {
+        let bad = |message: String| EvalError::File {
             path: path.clone(),
-            message: format!("line {}: not an episode record: {e}", i + 1),
-        })?);
+            message: format!("line {}: {message}", i + 1),
+        };
+        let body = match split_crc(line) {
+            Some((body, want)) => {
+                let got = crate::util::checksum::crc32(body.as_bytes());
+                if got != want {
+                    return Err(bad(format!(
+                        "checksum {got:08x}, expected {want:08x}: the record was changed or damaged"
+                    )));
+                }
+                format!("{body}}}")
+            }
+            None => line.to_string(),
+        };
+        out.push(
+            serde_json::from_str(&body).map_err(|e| bad(format!("not an episode record: {e}")))?,
+        );
     }
     Ok((out, torn))
+}
+
+/// The field a record line ends with: `{...,"crc32":N}`, N the CRC-32 of `{...` (the line up to
+/// the comma), so that the check needs no JSON canonicalisation.
+const CRC_FIELD: &str = ",\"crc32\":";
+
+/// A record line's JSON without its checksum field (and without its closing brace) and the
+/// checksum; None for a line written before checksums.
+fn split_crc(line: &str) -> Option<(&str, u32)> {
+    let line = line.trim_end();
+    let at = line.rfind(CRC_FIELD)?;
+    let digits = line[at + CRC_FIELD.len()..].strip_suffix('}')?;
+    Some((&line[..at], digits.parse().ok()?))
+}
+
+/// `r` as one line of `episodes.jsonl`, checksum included (no newline).
+fn record_line(r: &EpisodeRecord) -> String {
+    let json = serde_json::to_string(r).expect("record serialises");
+    let body = json.strip_suffix('}').expect("a record is a JSON object");
+    format!(
+        "{body}{CRC_FIELD}{}}}",
+        crate::util::checksum::crc32(body.as_bytes())
+    )
 }
 
 /// The append side of `episodes.jsonl`.
 pub struct RecordLog {
     log: MetricsLog,
+    _lock: crate::util::fs::DirLock,
 }
 
 impl RecordLog {
@@ -369,6 +413,11 @@ impl RecordLog {
     /// records already there.
     pub fn open(dir: &Path) -> Result<(Self, Vec<EpisodeRecord>), EvalError> {
         let path: PathBuf = dir.join(RECORDS);
+        let lock =
+            crate::util::fs::DirLock::try_exclusive(dir, ".lock").map_err(|e| EvalError::File {
+                path: dir.to_path_buf(),
+                message: e.to_string(),
+            })?;
         let (records, torn) = read_records(dir)?;
         if torn {
             let text = std::fs::read_to_string(&path).map_err(EvalError::io(&path))?;
@@ -376,13 +425,14 @@ impl RecordLog {
             crate::util::fs::atomic_write(&path, keep.as_bytes()).map_err(EvalError::io(&path))?;
         }
         let log = MetricsLog::append(&path).map_err(EvalError::io(&path))?;
-        Ok((Self { log }, records))
+        Ok((Self { log, _lock: lock }, records))
     }
 
     pub fn append(&mut self, r: &EpisodeRecord) -> Result<(), EvalError> {
-        let v = serde_json::to_value(r).expect("record serialises");
         let path = self.log.path().to_path_buf();
-        self.log.write(&v).map_err(EvalError::io(&path))
+        self.log
+            .write_line(&record_line(r))
+            .map_err(EvalError::io(&path))
     }
 }
 
@@ -431,6 +481,44 @@ mod tests {
         assert!(!torn);
         assert_eq!(all.len(), 2);
         assert_eq!(all[1].episode, 1);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_changed_record_is_caught_and_old_lines_still_read() {
+        let dir = std::env::temp_dir().join(format!("storm-records-crc-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let g = grid(&["t".into()], &[Shift::None], 2, 0);
+        // A line of an evaluation written before checksums: no crc32 field.
+        let old = serde_json::to_string(&rec(&g[0], 0, Status::Ok)).unwrap();
+        std::fs::write(dir.join(RECORDS), format!("{old}\n")).unwrap();
+        {
+            let (mut log, before) = RecordLog::open(&dir).unwrap();
+            assert_eq!(before.len(), 1);
+            // A second evaluation on the folder while this one appends is refused.
+            let err = RecordLog::open(&dir).err().expect("refused").to_string();
+            assert!(
+                err.contains(&format!("pid {}", std::process::id())),
+                "{err}"
+            );
+            let mut r = rec(&g[1], 0, Status::Ok);
+            r.steps = 120;
+            log.append(&r).unwrap();
+        }
+        let (all, _) = read_records(&dir).unwrap();
+        assert_eq!(all.len(), 2);
+        assert_eq!(all[1].steps, 120);
+        let text = std::fs::read_to_string(dir.join(RECORDS)).unwrap();
+        assert!(text.lines().nth(1).unwrap().contains("\"crc32\":"));
+        // One digit changed on disk: still valid JSON, no longer the record that was written.
+        std::fs::write(
+            dir.join(RECORDS),
+            text.replace("\"steps\":120", "\"steps\":720"),
+        )
+        .unwrap();
+        let err = read_records(&dir).unwrap_err().to_string();
+        assert!(err.contains("line 2") && err.contains("checksum"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

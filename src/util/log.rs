@@ -67,7 +67,12 @@ impl MetricsLog {
     }
 
     pub fn write(&mut self, value: &serde_json::Value) -> std::io::Result<()> {
-        let mut line = serde_json::to_string(value).expect("json serialises");
+        self.write_line(&serde_json::to_string(value).expect("json serialises"))
+    }
+
+    /// Append one line already rendered as JSON (a record that carries its own checksum).
+    pub fn write_line(&mut self, json: &str) -> std::io::Result<()> {
+        let mut line = json.to_string();
         line.push('\n');
         self.file.write_all(line.as_bytes())?;
         self.file.flush()

@@ -1,6 +1,7 @@
 //! Level 0: helpers every other layer may use (files, weight resolution, configs, devices).
 //! Nothing here knows about models or datasets.
 
+pub mod checksum;
 pub mod config;
 pub mod device;
 pub mod font;
