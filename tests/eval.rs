@@ -75,6 +75,8 @@ fn outcomes(dir: &Path) -> Vec<Value> {
             o.remove("wall_s");
             o.remove("worker");
             o.remove("attempt");
+            // The line's checksum covers the wall time too.
+            o.remove("crc32");
             r
         })
         .collect();

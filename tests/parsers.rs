@@ -175,13 +175,14 @@ fn webdataset_tar_reader_never_panics_on_damaged_shards() {
 fn episode_header_reader_never_panics() {
     let dir = common::tmp_dir("prop-episode");
     let p = dir.join("episode_000000.safetensors");
+    const ALPHABET: &[u8] = b"abc{}:\",[]0123";
     cases("episode-header", 128, |rng| {
         // A header-length prefix (sometimes larger than the file), then noise or near-JSON.
         let header = if rng.random_bool(0.5) {
             bytes(rng, 300)
         } else {
             let inner: String = (0..rng.random_range(0..30))
-                .map(|_| *b"abc{}:\",[]0123".get(rng.random_range(0..15)).unwrap() as char)
+                .map(|_| ALPHABET[rng.random_range(0..ALPHABET.len())] as char)
                 .collect();
             format!("{{\"__metadata__\":{{\"storm\":\"{inner}\"}}}}").into_bytes()
         };

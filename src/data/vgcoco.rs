@@ -49,6 +49,9 @@ pub fn index_tar(path: &Path) -> Result<Vec<TarMember>, DataError> {
                 pos,
                 if pos == len {
                     "the file ends without the end-of-archive block".into()
+                } else if pos > len {
+                    // A damaged size field sent the walk past the end (found by tests/parsers.rs).
+                    format!("the file ends at byte {len}, before this header")
                 } else {
                     format!("the file ends {} bytes into a header", len - pos)
                 },
