@@ -749,7 +749,8 @@ fn corruption_sweep_every_damaged_file_is_noticed() {
     let demos = dir.join("demos");
     let ep = episode_dataset(&demos);
     // Everything an episode holds, as numbers: what a damaged file must not silently change.
-    let contents = || -> Result<(String, Vec<(String, Vec<f64>)>), String> {
+    type Contents = (String, Vec<(String, Vec<f64>)>);
+    let contents = || -> Result<Contents, String> {
         let store = storm::data::episodes::EpisodeStore::open(&demos).map_err(|e| e.to_string())?;
         store.verify(0).map_err(|e| e.to_string())?;
         let e = store.load(0).map_err(|e| e.to_string())?;
