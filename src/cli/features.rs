@@ -10,6 +10,7 @@ use candle_core::{DType, Device, Tensor};
 use crate::backbones::clip::{ClipDense, ClipVision, DenseMode};
 use crate::backbones::dinov2::{Dinov2, PosInterp};
 use crate::backbones::preprocess::{Preprocess, Resize};
+use crate::backbones::sam::Sam;
 use crate::backbones::Weights;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -17,6 +18,8 @@ pub enum Kind {
     Dinov2,
     ClipVision,
     ClipDense,
+    /// SAM image embeddings (`get_image_embeddings`, `(N, C, g, g)`).
+    Sam,
 }
 
 #[derive(Debug, clap::Args)]
@@ -25,7 +28,8 @@ pub struct Args {
     /// (org/name) in the local Hugging Face cache.
     #[arg(long)]
     pub model: String,
-    /// Which features: DINOv2 patch tokens, the CLIP vision tower, or dense CLIP patch features.
+    /// Which features: DINOv2 patch tokens, the CLIP vision tower, dense CLIP patch features, or
+    /// SAM image embeddings.
     #[arg(long, value_enum)]
     pub kind: Kind,
     /// An image (PNG/JPEG), a folder of images, or a .safetensors file holding normalised pixels.
@@ -114,6 +118,19 @@ pub fn load_pixels(input: &Path, key: &str, pre: &Preprocess, device: &Device) -
         .map(|im| (im.data.as_slice(), im.height, im.width))
         .collect();
     Ok(pre.apply_batch(&views, device)?)
+}
+
+/// SAM's input of every image under `input`: longest side resized to `size`, zero-padded square.
+pub fn sam_pixels(input: &Path, size: usize, device: &Device) -> Result<Tensor> {
+    let files = crate::data::image::list_images(input)?;
+    let mut out = Vec::with_capacity(files.len());
+    for f in &files {
+        let im = crate::data::image::load(f)?;
+        out.push(crate::backbones::sam::preprocess(
+            &im.data, im.height, im.width, size, device,
+        )?);
+    }
+    Ok(Tensor::stack(&out, 0)?)
 }
 
 fn preprocess_for(args: &Args, weights: &Weights, fallback: Preprocess) -> Result<Preprocess> {
@@ -207,6 +224,23 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
             })?;
             out.insert("dense_value".into(), outs[0].clone());
             out.insert("dense_maskclip".into(), outs[1].clone());
+        }
+        Kind::Sam => {
+            let model = Sam::load(&weights, DType::F32, device)?;
+            let pixels = if args.input.extension().and_then(|e| e.to_str()) == Some("safetensors") {
+                load_pixels(
+                    &args.input,
+                    &args.key,
+                    &Preprocess::dinov2_default(),
+                    device,
+                )?
+            } else {
+                sam_pixels(&args.input, model.image_size(), device)?
+            };
+            let outs = batched(&pixels, args.batch, |px| {
+                Ok(vec![model.image_embeddings(px)?])
+            })?;
+            out.insert("image_embeddings".into(), outs[0].clone());
         }
     }
     crate::util::fs::save_safetensors(&args.out, &out)?;

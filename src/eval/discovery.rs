@@ -343,7 +343,7 @@ pub fn bind_nouns(nouns: &[String], names: &[String]) -> Vec<i64> {
         .collect()
 }
 
-const PALETTE: [[u8; 3]; 12] = [
+pub(crate) const PALETTE: [[u8; 3]; 12] = [
     [230, 25, 75],
     [60, 180, 75],
     [255, 225, 25],

@@ -41,6 +41,7 @@ pub mod records;
 pub mod report;
 pub mod results;
 pub mod rollout;
+pub mod segment;
 pub mod sim;
 pub mod stats;
 pub mod suite;
