@@ -365,14 +365,14 @@ fn features_and_segment_commands_write_their_outputs() {
     );
 }
 
-/// Per-frame cost (docs/sam.md): one image embedding and one 64-prompt decoder call, on the tiny
-/// fixture and on a random-weight model of `facebook/sam-vit-base`'s size at 1024². Run with
-/// `cargo test --release --test sam -- --ignored --nocapture cost`.
+/// Per-frame cost (docs/sam.md): one image embedding and one decoder call of `prompts` point
+/// prompts, on the tiny fixture and on a random-weight model of `facebook/sam-vit-base`'s size at
+/// 1024². Run with `cargo test --test sam -- --ignored --nocapture cost`.
 #[test]
 #[ignore]
 fn cost_of_one_frame() {
     let dev = Device::Cpu;
-    let time = |sam: &Sam, reps: usize| {
+    let time = |name: &str, sam: &Sam, reps: usize, prompts: usize| {
         let s = sam.image_size();
         let px = Tensor::randn(0f32, 1.0, (1, 3, s, s), &dev).unwrap();
         let t0 = std::time::Instant::now();
@@ -381,40 +381,38 @@ fn cost_of_one_frame() {
             emb = Some(sam.image_embeddings(&px).unwrap());
         }
         let enc = t0.elapsed().as_secs_f64() / reps as f64;
+        println!("{name}: encoder {:.4} s", enc);
         let emb = emb.unwrap();
         let pts = (
-            Tensor::rand(0f32, s as f32, (1, 64, 1, 2), &dev).unwrap(),
-            Tensor::ones((1, 64, 1), DType::F32, &dev).unwrap(),
+            Tensor::rand(0f32, s as f32, (1, prompts, 1, 2), &dev).unwrap(),
+            Tensor::ones((1, prompts, 1), DType::F32, &dev).unwrap(),
         );
-        let prompts = Prompts {
+        let prompts_t = Prompts {
             points: Some(pts),
             boxes: None,
         };
         let t0 = std::time::Instant::now();
         for _ in 0..reps {
-            sam.predict(&emb, &prompts, true).unwrap();
+            sam.predict(&emb, &prompts_t, true).unwrap();
         }
         let dec = t0.elapsed().as_secs_f64() / reps as f64;
-        (enc, dec)
+        println!(
+            "{name}: decoder, {prompts} prompts {:.4} s ({:.2} ms per prompt)",
+            dec,
+            dec * 1e3 / prompts as f64
+        );
     };
-    let (e, d) = time(&model(), 20);
-    println!(
-        "sam-tiny 64x64: encoder {:.2} ms, decoder (64 prompts) {:.2} ms",
-        e * 1e3,
-        d * 1e3
-    );
+    time("sam-tiny 64x64", &model(), 20, 64);
     let cfg = sam::SamConfig::preset("base").unwrap();
     let map = candle_nn::VarMap::new();
     let vb = candle_nn::VarBuilder::from_varmap(&map, DType::F32, &dev);
     let base = Sam::new(&cfg, vb).unwrap();
     let params: usize = map.all_vars().iter().map(|v| v.elem_count()).sum();
-    let (e, d) = time(&base, 1);
     println!(
-        "sam-vit-base-sized ({:.1} M params) 1024x1024: encoder {:.2} s, decoder (64 prompts) {:.3} s",
-        params as f64 / 1e6,
-        e,
-        d
+        "sam-vit-base-sized: {:.1} M parameters",
+        params as f64 / 1e6
     );
+    time("sam-vit-base-sized 1024x1024", &base, 1, 16);
 }
 
 #[test]
@@ -484,4 +482,57 @@ fn sam_masks_are_scored_like_slot_masks() {
         bad.fg_ari.unwrap() < 0.5 && bad.mbo_instance.unwrap() < 0.6,
         "{bad:?}"
     );
+}
+
+#[test]
+fn discover_scores_sam_masks_on_a_dataset() {
+    let dir = tmp_dir("sam-discover");
+    let out = dir.join("disc.json");
+    let (ok, stdout, err) = storm(&[
+        "discover",
+        "--method",
+        "sam",
+        "--sam-model",
+        fixture("sam-tiny").to_str().unwrap(),
+        "--dataset",
+        "coco",
+        "--root",
+        fixture("coco-mini").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--limit",
+        "2",
+        "--overlays",
+        "1",
+    ]);
+    assert!(ok, "{err}");
+    assert!(stdout.contains("SAM ("), "{stdout}");
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    assert_eq!(j["counts"]["images"], 2, "{j}");
+    assert_eq!(
+        j["discovery"]["method"]["sam"]["generator"]["points_per_side"],
+        32
+    );
+    assert_eq!(
+        std::fs::read_dir(dir.join("disc-overlays"))
+            .unwrap()
+            .count(),
+        1
+    );
+    // Without a SAM checkpoint the method is refused with the flag to add.
+    let (ok, _, err) = storm(&[
+        "discover",
+        "--method",
+        "sam",
+        "--checkpoint",
+        "x",
+        "--dataset",
+        "coco",
+        "--root",
+        "x",
+        "--out",
+        "y",
+    ]);
+    assert!(!ok && err.contains("--sam-model"), "{err}");
 }

@@ -37,6 +37,9 @@ pub enum MethodArg {
     /// Per-image k-means of the module's frozen DINOv2 tokens, K = its slot count, seeded
     /// (`--seed`); no conditioning, so no binding hits.
     Kmeans,
+    /// SAM's automatic masks (`--sam-model`, segment-anything's default generator); no
+    /// conditioning, so no binding hits; `--checkpoint` is not needed.
+    Sam,
 }
 
 impl MethodArg {
@@ -44,6 +47,7 @@ impl MethodArg {
         match self {
             Self::Slots => format!("STORM ({})", checkpoint.display()),
             Self::Kmeans => format!("k-means, K = {k} ({} features)", checkpoint.display()),
+            Self::Sam => "SAM".into(),
         }
     }
 }
@@ -68,8 +72,12 @@ pub enum PresetArg {
 #[derive(Debug, clap::Args)]
 pub struct Args {
     /// A `storm pretrain` run folder (module.safetensors + module.json).
+    #[arg(long, required_unless_present = "sam_model")]
+    pub checkpoint: Option<PathBuf>,
+    /// The SAM checkpoint of `--method sam` (SamModel layout or a hub id such as
+    /// facebook/sam-vit-base).
     #[arg(long)]
-    pub checkpoint: PathBuf,
+    pub sam_model: Option<String>,
     /// The dataset's layout under --root.
     #[arg(long, value_enum)]
     pub dataset: DatasetArg,
@@ -158,7 +166,7 @@ impl BackboneArgs {
     }
 }
 
-fn discovery_config(args: &Args) -> DiscoveryConfig {
+pub(super) fn discovery_config(args: &Args) -> DiscoveryConfig {
     let base = match args.preset {
         Some(PresetArg::Paper) => DiscoveryConfig::paper(),
         None => DiscoveryConfig::default(),
@@ -185,7 +193,13 @@ fn discovery_config(args: &Args) -> DiscoveryConfig {
 }
 
 pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
-    let (module, _map, info) = load_module(&args.checkpoint, device).map_err(|e| anyhow!("{e}"))?;
+    let checkpoint = match (args.method, &args.sam_model, &args.checkpoint) {
+        (MethodArg::Sam, Some(sam), _) => return super::segment::discover(&args, sam, device),
+        (MethodArg::Sam, None, _) => bail!("--method sam needs --sam-model"),
+        (_, _, Some(c)) => c.clone(),
+        (_, _, None) => bail!("--checkpoint is needed for --method slots and kmeans"),
+    };
+    let (module, _map, info) = load_module(&checkpoint, device).map_err(|e| anyhow!("{e}"))?;
     let models = FrozenModels::load_for(&info, &args.backbones.overrides(), device)
         .map_err(|e| anyhow!("{e}"))?;
     let format = match args.dataset {
@@ -195,6 +209,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
         DatasetArg::Episodes => {
             return run_episodes(
                 &args,
+                &checkpoint,
                 &module,
                 &models,
                 info.models.image_size,
@@ -234,6 +249,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
                 score_masks(&m, &shape, &refs, None, &cfg, &mut acc).map_err(|e| anyhow!("{e}"))?;
                 (m, shape)
             }
+            MethodArg::Sam => unreachable!("--method sam returns at the top of run"),
         };
         let per = shape[1] * shape[2] * shape[3];
         for (i, rec) in recs.iter().enumerate() {
@@ -243,6 +259,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
                 let legend = match args.method {
                     MethodArg::Slots => slot_legend(rec, shape[1], &cfg, idx),
                     MethodArg::Kmeans => unconditioned_legend(k),
+                    MethodArg::Sam => unreachable!("--method sam returns at the top of run"),
                 };
                 let img = overlay(
                     &rec.image,
@@ -271,7 +288,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
     json["discovery"]["description"] = cfg.describe().into();
     json["discovery"]["method"] = method_json(args.method);
     crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let name = args.method.name(&args.checkpoint, k);
+    let name = args.method.name(&checkpoint, k);
     let md = format!("{}\n{}\n", report.markdown(&name), cfg.describe());
     crate::util::fs::atomic_write(&stem.with_extension("md"), md.as_bytes())?;
     print!("{md}");
@@ -291,6 +308,7 @@ fn method_json(m: MethodArg) -> serde_json::Value {
         MethodArg::Kmeans => {
             serde_json::json!({"kmeans": {"init": "k-means++", "max_iters": MAX_ITERS}})
         }
+        MethodArg::Sam => serde_json::json!("sam"),
     }
 }
 
@@ -308,6 +326,7 @@ fn unconditioned_legend(k: usize) -> SlotLegend {
 /// (`robot_arm_binding_hits`): does the slot conditioned on "robot arm" cover the arm?
 fn run_episodes(
     args: &Args,
+    checkpoint: &Path,
     module: &StormModule,
     models: &FrozenModels,
     image_size: usize,
@@ -387,6 +406,7 @@ fn run_episodes(
                         .map_err(|e| anyhow!("{e}"))?
                 }
                 MethodArg::Kmeans => kmeans_masks(&feats, models.grid, k, cfg.seed, scored)?,
+                MethodArg::Sam => unreachable!("--method sam returns at the top of run"),
             };
             let selected: Vec<Vec<i64>> = chunk
                 .iter()
@@ -469,7 +489,7 @@ fn run_episodes(
         "method": method_json(args.method),
     });
     crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let name = args.method.name(&args.checkpoint, k);
+    let name = args.method.name(checkpoint, k);
     let mut md = report.markdown(&name);
     if let Some(h) = robot.binding_hits {
         md.push_str(&format!(

@@ -121,3 +121,103 @@ pub fn run(args: Args, device: &Device) -> Result<()> {
     );
     Ok(())
 }
+
+/// `storm discover --method sam --sam-model M`: SAM's automatic masks of every image (or every
+/// `--frame-stride`-th episode frame) scored with the discovery metrics against the dataset's
+/// ground truth, as the slot modules are; the metrics JSON, its Markdown table and overlays are
+/// written as `discover` writes them. SAM's masks are not conditioned on nouns: no binding hits.
+pub fn discover(args: &super::discover::Args, sam_model: &str, device: &Device) -> Result<()> {
+    use super::discover::DatasetArg;
+    use crate::data::episodes::{episode_records, read_mask_entities, EpisodeStore};
+    use crate::data::{Dataset, Format, ImageRecord};
+    use crate::eval::{MetricAccumulator, MetricsReport};
+
+    let weights = Weights::resolve(sam_model)?;
+    let sam = Sam::load(&weights, DType::F32, device)?;
+    let mut cfg = super::discover::discovery_config(args);
+    cfg.condition = false;
+    let amg_cfg = AmgConfig::default();
+    let limit = args.limit.unwrap_or(usize::MAX);
+    let records: Box<dyn Iterator<Item = Result<ImageRecord>>> = match args.dataset {
+        DatasetArg::Episodes => {
+            let store = EpisodeStore::open(&args.root)?;
+            let camera = args
+                .camera
+                .clone()
+                .unwrap_or_else(|| store.info.cameras[0].clone());
+            let stride = args.frame_stride;
+            Box::new((0..store.len()).flat_map(move |i| {
+                let one = || -> Result<Vec<ImageRecord>> {
+                    let path = store.path(i).expect("index in range");
+                    let entities = read_mask_entities(&path)?.with_context(|| {
+                        format!(
+                            "{}: no entity table (storm.masks) in the header",
+                            path.display()
+                        )
+                    })?;
+                    Ok(episode_records(
+                        &store.load(i)?,
+                        &entities,
+                        &camera,
+                        stride,
+                    )?)
+                };
+                match one() {
+                    Ok(v) => v.into_iter().map(Ok).collect::<Vec<_>>(),
+                    Err(e) => vec![Err(e)],
+                }
+            }))
+        }
+        d => {
+            let format = match d {
+                DatasetArg::Coco => Format::Coco,
+                DatasetArg::Voc => Format::Voc,
+                _ => Format::VgCoco,
+            };
+            let ds = Dataset::open(format, &args.root, args.ann.as_deref())?;
+            Box::new((0..ds.len()).map(move |i| Ok(ds.record(i)?)))
+        }
+    };
+    let mut acc = MetricAccumulator::new(cfg.metric);
+    let stem = args.out.with_extension("");
+    let overlay_dir = PathBuf::from(format!("{}-overlays", stem.display()));
+    let mut ids = Vec::new();
+    for (idx, rec) in records.take(limit).enumerate() {
+        let rec = rec?;
+        let (h, w) = (rec.image.height, rec.image.width);
+        let px =
+            crate::backbones::sam::preprocess(&rec.image.data, h, w, sam.image_size(), device)?
+                .unsqueeze(0)?;
+        let masks = amg::generate(&sam, &sam.image_embeddings(&px)?, (h, w), &amg_cfg)?;
+        crate::eval::segment::score_generated(&masks, (h, w), &rec, &cfg, &mut acc)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
+        if idx < args.overlays {
+            let img = crate::eval::segment::overlay(&rec.image, &masks);
+            crate::eval::discovery::save_overlay(&overlay_dir, idx, &rec.id, &img)
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+        }
+        ids.push(rec.id);
+    }
+    let mut report = MetricsReport::new(&acc);
+    report.per_image.image_id = Some(ids.clone());
+    let mut json = serde_json::to_value(&report)?;
+    json["discovery"] = serde_json::to_value(&cfg)?;
+    json["discovery"]["description"] = cfg.describe().into();
+    json["discovery"]["method"] =
+        serde_json::json!({"sam": {"model": sam_model, "generator": amg_cfg}});
+    crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
+    let md = format!(
+        "{}\n{}\n",
+        report.markdown(&format!("SAM ({sam_model})")),
+        cfg.describe()
+    );
+    crate::util::fs::atomic_write(&stem.with_extension("md"), md.as_bytes())?;
+    print!("{md}");
+    println!(
+        "wrote {} ({} images), overlays in {}",
+        args.out.display(),
+        ids.len(),
+        overlay_dir.display()
+    );
+    Ok(())
+}
