@@ -1,8 +1,9 @@
 """Write tests/fixtures/sam-tiny/: a tiny random SamModel in the Hugging Face layout and golden
 outputs of transformers 5.27 for it.
 
-Run with a venv holding torch 2.15 + transformers 5.27 (scripts/setup-torch.sh):
-    /work/venv-torch/bin/python scripts/make-sam-fixture.py [OUT_DIR]
+Run with a venv holding torch 2.15 + transformers 5.27 (scripts/setup-torch.sh) and Pillow
+(`pip install pillow==11.3.0`, for the PIL image processor):
+    python scripts/make-sam-fixture.py [OUT_DIR]
 
 Goldens (f32 unless noted):
 - `pixel_values` (2, 3, 64, 64) random; `image_embeddings` = SamModel.get_image_embeddings.

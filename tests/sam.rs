@@ -406,8 +406,22 @@ fn cost_of_one_frame() {
     let cfg = sam::SamConfig::preset("base").unwrap();
     let map = candle_nn::VarMap::new();
     let vb = candle_nn::VarBuilder::from_varmap(&map, DType::F32, &dev);
-    let base = Sam::new(&cfg, vb).unwrap();
-    let params: usize = map.all_vars().iter().map(|v| v.elem_count()).sum();
+    Sam::new(&cfg, vb).unwrap();
+    // Frozen copies: a model on `Var`s would record the autograd graph and keep every
+    // intermediate tensor alive (14 GB at 1024²).
+    let frozen: std::collections::HashMap<String, Tensor> = map
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_detached_tensor()))
+        .collect();
+    let params: usize = frozen.values().map(|t| t.elem_count()).sum();
+    let base = Sam::new(
+        &cfg,
+        candle_nn::VarBuilder::from_tensors(frozen, DType::F32, &dev),
+    )
+    .unwrap();
     println!(
         "sam-vit-base-sized: {:.1} M parameters",
         params as f64 / 1e6

@@ -270,7 +270,10 @@ pub fn filter_masks(
         }
         let l = &logits[i * h * w..(i + 1) * h * w];
         let stability = stability_score(l, cfg.mask_threshold, cfg.stability_score_offset);
-        if cfg.stability_score_thresh > 0.0 && !(stability >= cfg.stability_score_thresh) {
+        // NaN (no pixel above the lower threshold) fails the filter, as torch's comparison does.
+        if cfg.stability_score_thresh > 0.0
+            && (stability.is_nan() || stability < cfg.stability_score_thresh)
+        {
             continue;
         }
         let mask: Vec<bool> = l.iter().map(|&v| v > cfg.mask_threshold).collect();
