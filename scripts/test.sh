@@ -24,6 +24,13 @@ if bash scripts/setup-onnx.sh; then
 else
   echo "test.sh: no ./.venv-onnx (package registry unreachable?); tests/import.rs will skip" >&2
 fi
+# openpi's websocket client (openpi-client 0.1.2 and its pins, ./.venv-serve, ~25 s the first time)
+# for the `storm serve` tests (tests/serve.rs): the same fallback as the onnx venv.
+if bash scripts/setup-serve.sh; then
+  export STORM_REQUIRE_SERVE=1
+else
+  echo "test.sh: no ./.venv-serve (package registry unreachable?); the openpi client test of tests/serve.rs will skip" >&2
+fi
 cargo test --locked "$@"
 # The `mkl` build (./.mkl: MKL's PyPI wheels, ~300 MB, pinned in scripts/setup-mkl.sh): the bf16
 # matmul's tolerance tests (tests/bf16.rs; on a CPU without AMX / AVX-512-BF16 they run on MKL's

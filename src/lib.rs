@@ -13,6 +13,7 @@
 //! | the module with its frozen backbones, exported and loaded | [`pipeline`] |
 //! | §III-C the policy: tokens, mask encodings, transformer decoder, GMM / MSE head; the `Policy` trait | [`policy`] |
 //! | §IV object discovery (Table I) and success rates in and out of distribution (Tables II–IV) | [`eval`] |
+//! | `storm serve`: a trained policy over openpi's websocket protocol | [`serve`] |
 //! | stage 1 (§IV-A pre-training) and stage 2 (§III-C joint slot–policy training) | [`train`] |
 //!
 //! Imports point one way, from `util` up to `cli` (see the README's architecture section;
@@ -27,6 +28,7 @@ pub mod eval;
 pub mod nn;
 pub mod pipeline;
 pub mod policy;
+pub mod serve;
 pub mod slots;
 pub mod train;
 pub mod util;

@@ -17,6 +17,7 @@ const RULES: &[(&str, &[&str])] = &[
     ("pipeline", &["nn", "data", "checkpoint", "backbones", "slots"]),
     ("policy", &["nn", "data", "checkpoint", "slots", "backbones", "pipeline", "envs"]),
     ("eval", &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "envs", "viz"]),
+    ("serve", &["nn", "data", "backbones", "policy", "envs"]),
     ("train", &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "eval", "viz"]),
 ];
 

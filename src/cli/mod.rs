@@ -16,6 +16,7 @@ mod nouns;
 mod pretrain;
 mod report;
 mod rollout;
+mod serve;
 mod synth;
 mod train_policy;
 
@@ -131,6 +132,8 @@ pub enum Command {
     TrainPolicy(train_policy::Args),
     /// Play episodes of one task with a fixed or trained policy; success rate.
     Rollout(rollout::Args),
+    /// Serve a trained policy over openpi's websocket protocol (docs/serve.md).
+    Serve(serve::Args),
     /// Success rates of a policy in and out of distribution (per-episode records, resumable,
     /// worker processes, shards); results.json / results.md.
     Eval(eval::Args),
@@ -259,6 +262,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             let venv = a.python.python_venv.clone();
             eval::run(a, &device, venv.as_deref())
         }
+        Command::Serve(a) => {
+            let venv = a.python.python_venv.clone();
+            serve::run(a, &device, venv.as_deref())
+        }
         Command::Report(a) => report::run(a),
         Command::Tasks(a) => {
             let venv = a.python.python_venv.clone();
@@ -299,6 +306,7 @@ impl Command {
             Command::TrainPolicy(_) => "train-policy",
             Command::Collect(_) => "collect",
             Command::Rollout(_) => "rollout",
+            Command::Serve(_) => "serve",
             Command::Eval(_) => "eval",
             Command::Report(_) => "report",
             Command::Tasks(_) => "tasks",
@@ -363,6 +371,7 @@ impl Command {
             Command::Rollout(a) => all(&mut a.compute, &mut a.precision, &mut a.python),
             Command::TrainPolicy(a) => all(&mut a.compute, &mut a.precision, &mut a.python),
             Command::Eval(a) => all(&mut a.compute, &mut a.precision, &mut a.python),
+            Command::Serve(a) => all(&mut a.compute, &mut a.precision, &mut a.python),
             Command::Report(_) => (None, None, None, None),
             Command::Tasks(a) => python(&mut a.python),
             Command::Nouns(a) => python(&mut a.python),

@@ -2,7 +2,7 @@
 //!
 //! Every policy, learned or fixed, implements [`Policy`]: `reset` at the start of an episode,
 //! `act` once per environment step (a learned policy predicts a chunk of actions and queues
-//! them, as LeRobot's `select_action` does). The episode loop of `storm collect`, `storm
+//! them, as LeRobot's `select_action` does), or `act_chunk` once per chunk. The episode loop of `storm collect`, `storm
 //! rollout` and `storm eval` drives this trait and nothing else.
 //!
 //! | file | owns |
@@ -37,6 +37,17 @@ pub trait Policy {
     fn reset(&mut self, instruction: &str, seed: u64) -> Result<(), PolicyError>;
     /// The action to apply now (the env's action size).
     fn act(&mut self, obs: &Observation) -> Result<Vec<f32>, PolicyError>;
+    /// The actions to apply from now until the policy needs its next observation, for a
+    /// caller that executes a whole chunk per query (`storm serve`). `frames` are the
+    /// observations since the previous call, oldest first, the last one now: the earlier ones
+    /// only join the frame history, so a caller that passes every frame it saw drives the
+    /// policy exactly as `act` once per step does. Default: one action, `act` on the last frame.
+    fn act_chunk(&mut self, frames: &[Observation]) -> Result<Vec<Vec<f32>>, PolicyError> {
+        let now = frames
+            .last()
+            .ok_or_else(|| PolicyError::Usage("act_chunk without an observation".into()))?;
+        Ok(vec![self.act(now)?])
+    }
     /// What the policy's slots looked at in the newest frame it encoded, for recordings
     /// (`storm eval --record` in a rerun build). `None` for policies without slots.
     fn slot_view(&self) -> Option<&SlotView> {

@@ -320,22 +320,7 @@ impl Policy for LearnedPolicy {
             return Err(PolicyError::Usage("act before reset".into()));
         }
         let frame = self.frame_of(obs)?;
-        let h = self.info.policy.history;
-        if self.history.is_empty() {
-            // The first frame stands in for the frames before the episode, as in training.
-            for _ in 0..h - 1 {
-                self.history.push_back(HistFrame {
-                    image: frame.image.clone(),
-                    state: frame.state.clone(),
-                    proprio: frame.proprio.clone(),
-                    tokens: None,
-                });
-            }
-        }
-        self.history.push_back(frame);
-        while self.history.len() > h {
-            self.history.pop_front();
-        }
+        self.push_frame(frame);
         let norm = self.info.action_norm.clone();
         let action = if let Some(k) = self.info.policy.temporal_ensemble {
             let chunk = self.query()?;
@@ -370,8 +355,51 @@ impl Policy for LearnedPolicy {
         Ok(norm.unnormalize(&action))
     }
 
+    fn act_chunk(&mut self, frames: &[Observation]) -> Result<Vec<Vec<f32>>, PolicyError> {
+        let (now, before) = frames
+            .split_last()
+            .ok_or_else(|| PolicyError::Usage("act_chunk without an observation".into()))?;
+        if self.task.is_none() {
+            return Err(PolicyError::Usage("act before reset".into()));
+        }
+        for obs in before {
+            let f = self.frame_of(obs)?;
+            self.push_frame(f);
+        }
+        // The caller executes the whole chunk before its next call, which starts a new one.
+        self.queue.clear();
+        let mut chunk = vec![self.act(now)?];
+        while let Some(a) = self.queue.pop_front() {
+            chunk.push(self.info.action_norm.unnormalize(&a));
+            self.t += 1;
+        }
+        Ok(chunk)
+    }
+
     fn slot_view(&self) -> Option<&SlotView> {
         self.view.as_ref()
+    }
+}
+
+impl LearnedPolicy {
+    /// Add the newest frame to the history (kept at `policy.history` frames).
+    fn push_frame(&mut self, frame: HistFrame) {
+        let h = self.info.policy.history;
+        if self.history.is_empty() {
+            // The first frame stands in for the frames before the episode, as in training.
+            for _ in 0..h - 1 {
+                self.history.push_back(HistFrame {
+                    image: frame.image.clone(),
+                    state: frame.state.clone(),
+                    proprio: frame.proprio.clone(),
+                    tokens: None,
+                });
+            }
+        }
+        self.history.push_back(frame);
+        while self.history.len() > h {
+            self.history.pop_front();
+        }
     }
 }
 
