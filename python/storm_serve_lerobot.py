@@ -15,8 +15,8 @@ policy, on top of openpi's `WebsocketClientPolicy`:
 It needs `openpi-client` and numpy (scripts/setup-serve.sh makes such a venv), not lerobot.
 
 Observations are accepted in either of LeRobot's two layouts:
-- a dataset frame / processed batch: `observation.state` (vector) and
-  `observation.images.<camera>` (H×W×3 uint8, or C×H×W floats in [0, 1] as LeRobot's dataset
+- a dataset frame / processed batch: `observation.state` (vector), `observation.environment_state`
+  (for `state` policies) and `observation.images.<camera>` (H×W×3 uint8, or C×H×W floats in [0, 1] as LeRobot's dataset
   returns them, with or without a batch axis of 1);
 - a robot's `get_observation()`: one float per motor (`<motor>.pos`, ...) in the robot's key
   order, and the camera frames under the camera names (H×W×3 uint8).
@@ -65,6 +65,8 @@ class StormServePolicy:
                 [float(v) for k, v in obs.items() if np.ndim(v) == 0], np.float32
             )
         frame = {"state": state}
+        if "observation.environment_state" in obs:
+            frame["environment_state"] = np.asarray(obs["observation.environment_state"], np.float64).reshape(-1)
         if self.camera is not None:
             for key in (f"observation.images.{self.camera}", self.camera):
                 if key in obs:
@@ -82,6 +84,8 @@ class StormServePolicy:
                 "observation/state": np.stack([f["state"] for f in self._frames]),
                 "prompt": self.prompt,
             }
+            if all("environment_state" in f for f in self._frames):
+                msg["observation/environment_state"] = np.stack([f["environment_state"] for f in self._frames])
             if self.camera is not None:
                 msg[f"observation/images/{self.camera}"] = np.stack([f["image"] for f in self._frames])
             if self._first:

@@ -456,7 +456,7 @@ fn openpi_replay(
     write_episode(ep, dir);
     let out = dir.join(format!("served-{mode}.f32"));
     let mut cmd = Command::new(venv.join("bin/python"));
-    cmd.arg(repo().join("tests/openpi_client.py"))
+    cmd.arg(repo().join("tests/serve_client.py"))
         .args([mode, "--port", &port.to_string(), "--episode"])
         .arg(dir)
         .arg("--out")

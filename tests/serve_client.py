@@ -1,18 +1,18 @@
 """openpi's own websocket client (openpi-client 0.1.2, unmodified) against `storm serve`.
 
-    python tests/openpi_client.py replay --port P --episode DIR --out FILE [--api-key K]
+    python tests/serve_client.py replay --port P --episode DIR --out FILE [--api-key K]
         Plays back an episode that storm recorded in process (DIR/episode.json and raw arrays,
         written by tests/serve.rs) through the server the way a robot client runs a chunked
         policy: one message per chunk carrying the frames since the previous message, the
         reply's actions executed in order. Writes the served actions as raw float32 (steps, A)
         to FILE and the reply of every message to FILE.json.
 
-    python tests/openpi_client.py lerobot --port P --episode DIR --out FILE [--api-key K]
+    python tests/serve_client.py lerobot --port P --episode DIR --out FILE [--api-key K]
         The same episode through python/storm_serve_lerobot.py, a step at a time, the frames
-        given in LeRobot's dataset layout (`observation.state`, `observation.images.<camera>`
-        as C×H×W floats in [0, 1]).
+        given in LeRobot's dataset layout (`observation.state`, `observation.environment_state`,
+        `observation.images.<camera>` as C×H×W floats in [0, 1]).
 
-    python tests/openpi_client.py bench --port P --messages N --clients C [--frames T]
+    python tests/serve_client.py bench --port P --messages N --clients C [--frames T]
         Round-trip time per chunk, C clients at once, random images at the policy's frame size;
         prints one JSON line.
 
@@ -78,12 +78,13 @@ def lerobot(args):
     steps, (h, w), p = meta["steps"], meta["image_hw"], meta["proprio_dim"]
     images = np.fromfile(f"{args.episode}/images.u8", np.uint8).reshape(steps, h, w, 3)
     proprio = np.fromfile(f"{args.episode}/proprio.f32", np.float32).reshape(steps, p)
+    env_state = np.fromfile(f"{args.episode}/env_state.f64", np.float64).reshape(steps, -1)
     policy = StormServePolicy("127.0.0.1", args.port, prompt=meta["prompt"], api_key=args.api_key)
     policy.reset(seed=meta["seed"])
     camera = policy.camera
     actions = []
     for t in range(steps):
-        obs = {"observation.state": proprio[t]}
+        obs = {"observation.state": proprio[t], "observation.environment_state": env_state[t]}
         if camera is not None:
             obs[f"observation.images.{camera}"] = np.transpose(images[t], (2, 0, 1)).astype(np.float32) / 255.0
         actions.append(policy.select_action(obs))
