@@ -310,8 +310,10 @@ mod tests {
         }
     }
 
-    /// A message with `(key, dtype, shape, bytes)` arrays and extra scalar fields, as
-    /// msgpack_numpy lays it out.
+    /// `(key, dtype, shape, bytes)` of each array of a message.
+    type Arrays<'a> = Vec<(&'a str, &'a str, &'a [usize], Vec<u8>)>;
+
+    /// A message with these arrays, a prompt and `reset`, as msgpack_numpy lays it out.
     fn message(arrays: &[(&str, &str, &[usize], Vec<u8>)], reset: bool) -> Vec<u8> {
         let mut w = Writer::new();
         w.map_len(arrays.len() + 2);
@@ -395,7 +397,7 @@ mod tests {
     #[test]
     fn wrong_keys_dtypes_and_shapes_name_the_key() {
         let img = || vec![0u8; 48];
-        let cases: Vec<(Vec<(&str, &str, &[usize], Vec<u8>)>, &str)> = vec![
+        let cases: Vec<(Arrays, &str)> = vec![
             (
                 vec![("observation/state", "<f4", &[2], f32s(&[0.0, 0.0]))],
                 "`observation/images/corner4` is missing",
