@@ -2,8 +2,9 @@
 //!
 //! Every policy, learned or fixed, implements [`Policy`]: `reset` at the start of an episode,
 //! `act` once per environment step (a learned policy predicts a chunk of actions and queues
-//! them, as LeRobot's `select_action` does), or `act_chunk` once per chunk. The episode loop of `storm collect`, `storm
-//! rollout` and `storm eval` drives this trait and nothing else.
+//! them, as LeRobot's `select_action` does), or `act_chunk` once per chunk (`storm serve`).
+//! The episode loop of `storm collect`, `storm rollout` and `storm eval` drives this trait and
+//! nothing else.
 //!
 //! | file | owns |
 //! |---|---|
