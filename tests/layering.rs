@@ -19,6 +19,7 @@ const RULES: &[(&str, u8, &[&str])] = &[
     ("policy", 4, &["nn", "data", "checkpoint", "slots", "backbones", "pipeline", "envs"]),
     ("eval", 5, &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "envs", "viz"]),
     ("train", 6, &["nn", "data", "checkpoint", "backbones", "slots", "pipeline", "policy", "eval", "viz"]),
+    ("serve", 5, &["nn", "data", "backbones", "policy", "envs"]),
     ("cli", 7, &[]),
 ];
 
