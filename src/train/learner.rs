@@ -175,6 +175,13 @@ pub fn fit<S: TrainStep>(
         save(run, state.step, &stage.trained(), state)
     };
     let (mut first, mut last, mut val) = (None, None, None);
+    // A run of no steps (`--steps 0`: the untrained module) ends at step 0: validate it there.
+    if total == 0 && state.step == 0 {
+        if let Some(v) = stage.validate(0, true, &rec)? {
+            log.write(&S::validation_line(&v, 0, true))?;
+            val = Some(v);
+        }
+    }
     let t0 = Instant::now();
     let start = state.step;
     while state.step < end {
