@@ -5,8 +5,11 @@ mod common;
 
 use common::fixture;
 use storm::data::{Dataset, Format, ImageRecord};
-use storm::eval::discovery::{gt_image, GtImage, Protocol};
-use storm::eval::{GtMasks, MetricAccumulator, MetricConfig, SoftMasks};
+use storm::eval::discovery::{
+    gt_image, DiscoveryConfig, DiscoveryReport, EpisodesEntry, EpisodesReport, GtImage, Method,
+    Protocol, ProtocolEntry,
+};
+use storm::eval::{GtMasks, MetricAccumulator, MetricConfig, MetricsReport, SoftMasks};
 
 /// One-hot "soft" masks on the GT grid: pixel p goes to slot `label(p)`.
 fn one_hot(gt: &GtImage, k: usize, label: impl Fn(usize) -> usize) -> Vec<f32> {
@@ -117,4 +120,109 @@ fn coco_crowds_are_ignored_and_not_objects() {
         check_ignored_pixels_do_not_count(&rec);
     }
     assert_eq!(crowd_images, 2, "the fixture has two crowd regions");
+}
+
+/// A scored 2 × 2 image: slot 0 covers the one object (left column), slot 1 the background; the
+/// object's noun conditioned slot 0, so binding hits are counted.
+fn scored_accumulator(cfg: MetricConfig) -> MetricAccumulator {
+    let pred = [1.0f32, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0];
+    let instances = [1u8, 0, 1, 0];
+    let classes = [3i64];
+    let p = SoftMasks::new("pred_masks", &pred, &[1, 2, 2, 2]).unwrap();
+    let g = GtMasks::new(&instances, &[1, 1, 2, 2], &classes, &[1, 1], None)
+        .unwrap()
+        .with_selected(&[0, -1], &[1, 2])
+        .unwrap();
+    let mut acc = MetricAccumulator::new(cfg);
+    acc.update(&p, &g).unwrap();
+    acc
+}
+
+fn report(episodes: Option<EpisodesReport>, method: Method) -> DiscoveryReport {
+    let config = DiscoveryConfig {
+        seed: 7,
+        ..DiscoveryConfig::paper()
+    };
+    let mut metrics = MetricsReport::new(&scored_accumulator(config.metric));
+    metrics.per_image.image_id = Some(vec!["img-1".into()]);
+    DiscoveryReport {
+        metrics,
+        precision: "f32".into(),
+        discovery: ProtocolEntry {
+            description: config.describe(),
+            config,
+            method: method.entry(),
+        },
+        episodes,
+    }
+}
+
+/// `storm discover`'s metrics JSON keeps the fields it had before the report was typed (the metric
+/// report at the top, `precision`, `discovery` with the protocol and method; for episodes the
+/// robot arm's binding and `episodes`), and reads back to the same report.
+#[test]
+fn discovery_report_has_the_json_fields_and_round_trips() {
+    let r = report(None, Method::Slots);
+    let j = serde_json::to_value(&r).unwrap();
+    assert_eq!(j["mbo_instance"], 1.0);
+    assert_eq!(j["corloc"], 1.0);
+    assert_eq!(j["binding_hits"], 1.0);
+    assert_eq!(j["counts"]["images"], 1);
+    assert_eq!(j["counts"]["conditioned_slots"], 1);
+    assert_eq!(j["per_image"]["image_id"][0], "img-1");
+    assert!(j["protocol"].as_str().unwrap().starts_with("OCLF"));
+    assert_eq!(j["precision"], "f32");
+    assert_eq!(j["discovery"]["masks"], "slot-attention");
+    assert_eq!(j["discovery"]["protocol"], "full");
+    assert_eq!(j["discovery"]["gt_size"], 320);
+    assert_eq!(j["discovery"]["condition"], true);
+    assert_eq!(j["discovery"]["seed"], 7);
+    assert_eq!(j["discovery"]["method"], "slots");
+    assert!(j["discovery"]["description"]
+        .as_str()
+        .unwrap()
+        .contains("the paper's Table I protocol"));
+    assert!(j.get("episodes").is_none() && j.get("robot_arm_binding_hits").is_none());
+    let back: DiscoveryReport = serde_json::from_value(j.clone()).unwrap();
+    assert!(back.episodes.is_none());
+    assert_eq!(back.scored(), 1);
+    assert_eq!(serde_json::to_value(&back).unwrap(), j);
+    let md = back.markdown("STORM (run)");
+    assert!(md.contains("| STORM (run) | 100.0 |"), "{md}");
+    assert!(
+        md.ends_with(&format!("\n{}\n", r.discovery.description)),
+        "{md}"
+    );
+
+    let episodes = EpisodesReport {
+        robot_arm_binding_hits: Some(0.5),
+        robot_arm_conditioned: Some(2),
+        episodes: EpisodesEntry {
+            root: "data/eps".into(),
+            camera: "corner".into(),
+            frame_stride: 10,
+            frames: 3,
+            nouns: [(
+                "pick-place".to_string(),
+                vec!["puck".to_string(), "robot arm".to_string()],
+            )]
+            .into(),
+        },
+    };
+    let r = report(Some(episodes.clone()), Method::Kmeans);
+    let j = serde_json::to_value(&r).unwrap();
+    assert_eq!(j["robot_arm_binding_hits"], 0.5);
+    assert_eq!(j["robot_arm_conditioned"], 2);
+    assert_eq!(j["episodes"]["camera"], "corner");
+    assert_eq!(j["episodes"]["frames"], 3);
+    assert_eq!(j["episodes"]["nouns"]["pick-place"][1], "robot arm");
+    assert_eq!(j["discovery"]["method"]["kmeans"]["init"], "k-means++");
+    let back: DiscoveryReport = serde_json::from_value(j.clone()).unwrap();
+    assert_eq!(back.episodes, Some(episodes));
+    assert_eq!(back.discovery.method, Method::Kmeans.entry());
+    assert_eq!(back.scored(), 3);
+    assert_eq!(serde_json::to_value(&back).unwrap(), j);
+    assert!(back
+        .markdown("k-means")
+        .ends_with("\n\"robot arm\" binding hits: 50.0% of 2 frames\n"));
 }

@@ -10,16 +10,12 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, bail, Result};
 use candle_core::Device;
 
-use crate::data::episodes::{episode_records, read_mask_entities, EpisodeStore};
-use crate::data::{Dataset, Format, ImageRecord};
+use crate::data::Format;
 use crate::eval::discovery::{
-    bind_nouns, input_preprocess, overlay, predict_masks, save_overlay, score_batch, score_masks,
-    slot_legend, DiscoveryConfig, MaskSource, Protocol, SlotLegend,
+    self, Discoverer, DiscoveryConfig, MaskSource, Method, Protocol, RunOptions, Source,
 };
-use crate::eval::kmeans::{kmeans_masks, MAX_ITERS};
-use crate::eval::{MetricAccumulator, MetricConfig, MetricsReport};
+use crate::eval::MetricConfig;
 use crate::pipeline::{load_module, BackboneOverrides, FrozenModels};
-use crate::slots::StormModule;
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 pub enum DatasetArg {
@@ -40,16 +36,6 @@ pub enum MethodArg {
     /// SAM's automatic masks (`--sam-model`, segment-anything's default generator); no
     /// conditioning, so no binding hits; `--checkpoint` is not needed.
     Sam,
-}
-
-impl MethodArg {
-    fn name(self, checkpoint: &Path, k: usize) -> String {
-        match self {
-            Self::Slots => format!("STORM ({})", checkpoint.display()),
-            Self::Kmeans => format!("k-means, K = {k} ({} features)", checkpoint.display()),
-            Self::Sam => "SAM".into(),
-        }
-    }
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -202,308 +188,55 @@ pub fn run(args: Args, device: &Device, venv: Option<&Path>) -> Result<()> {
     let (module, _map, info) = load_module(&checkpoint, device).map_err(|e| anyhow!("{e}"))?;
     let models = FrozenModels::load_for(&info, &args.backbones.overrides(), device)
         .map_err(|e| anyhow!("{e}"))?;
-    let format = match args.dataset {
-        DatasetArg::Coco => Format::Coco,
-        DatasetArg::Voc => Format::Voc,
-        DatasetArg::Vgcoco => Format::VgCoco,
-        DatasetArg::Episodes => {
-            return run_episodes(
-                &args,
-                &checkpoint,
-                &module,
-                &models,
-                info.models.image_size,
-                device,
-                venv,
-            )
-        }
+    let dataset = |format| Source::Dataset {
+        format,
+        root: args.root.clone(),
+        ann: args.ann.clone(),
     };
-    let ds = Dataset::open(format, &args.root, args.ann.as_deref())?;
-    let n = args.limit.map_or(ds.len(), |l| l.min(ds.len()));
-    let cfg = discovery_config(&args);
-    let k = module.cfg.num_slots;
-    let pre = input_preprocess(&models, cfg.protocol, info.models.image_size);
-    let mut acc = MetricAccumulator::new(cfg.metric);
+    let source = match args.dataset {
+        DatasetArg::Coco => dataset(Format::Coco),
+        DatasetArg::Voc => dataset(Format::Voc),
+        DatasetArg::Vgcoco => dataset(Format::VgCoco),
+        DatasetArg::Episodes => Source::Episodes {
+            root: args.root.clone(),
+            camera: args.camera.clone(),
+            frame_stride: args.frame_stride,
+        },
+    };
+    let method = match args.method {
+        MethodArg::Slots => Method::Slots,
+        MethodArg::Kmeans => Method::Kmeans,
+        MethodArg::Sam => unreachable!("--method sam returned above"),
+    };
     let stem = args.out.with_extension("");
-    let overlay_dir = PathBuf::from(format!("{}-overlays", stem.display()));
-    let bar = crate::util::progress::bar(n as u64, "discover");
-    let mut ids = Vec::with_capacity(n);
-    let mut start = 0;
-    while start < n {
-        let end = (start + args.batch.max(1)).min(n);
-        let recs: Vec<ImageRecord> = (start..end)
-            .map(|i| ds.record(i))
-            .collect::<Result<_, _>>()?;
-        let refs: Vec<&ImageRecord> = recs.iter().collect();
-        let images: Vec<_> = recs.iter().map(|r| &r.image).collect();
-        let feats = models
-            .dinov2_features_with(&pre, &images, device)
-            .map_err(|e| anyhow!("{e}"))?;
-        let (masks, shape) = match args.method {
-            MethodArg::Slots => score_batch(
-                &module, &models, &feats, &refs, start, &cfg, &mut acc, device,
-            )
-            .map_err(|e| anyhow!("{e}"))?,
-            MethodArg::Kmeans => {
-                let (m, shape) = kmeans_masks(&feats, models.grid, k, cfg.seed, start)?;
-                score_masks(&m, &shape, &refs, None, &cfg, &mut acc).map_err(|e| anyhow!("{e}"))?;
-                (m, shape)
-            }
-            MethodArg::Sam => unreachable!("--method sam returns at the top of run"),
-        };
-        let per = shape[1] * shape[2] * shape[3];
-        for (i, rec) in recs.iter().enumerate() {
-            let idx = start + i;
-            ids.push(rec.id.clone());
-            if idx < args.overlays {
-                let legend = match args.method {
-                    MethodArg::Slots => slot_legend(rec, shape[1], &cfg, idx),
-                    MethodArg::Kmeans => unconditioned_legend(k),
-                    MethodArg::Sam => unreachable!("--method sam returns at the top of run"),
-                };
-                let img = overlay(
-                    &rec.image,
-                    &rec.masks,
-                    &legend,
-                    &masks[i * per..(i + 1) * per],
-                    shape[1],
-                    (shape[2], shape[3]),
-                    224,
-                    device,
-                )
-                .map_err(|e| anyhow!("{e}"))?;
-                save_overlay(&overlay_dir, idx, &rec.id, &img).map_err(|e| anyhow!("{e}"))?;
-            }
-        }
-        bar.inc((end - start) as u64);
-        start = end;
-    }
-    bar.finish_and_clear();
-    let mut report = MetricsReport::new(&acc);
-    report.per_image.image_id = Some(ids);
-    // The metrics JSON with the discovery protocol that produced it.
-    let mut json = serde_json::to_value(&report)?;
-    json["discovery"] = serde_json::to_value(&cfg)?;
-    json["precision"] = serde_json::json!(crate::nn::precision::current().as_str());
-    json["discovery"]["description"] = cfg.describe().into();
-    json["discovery"]["method"] = method_json(args.method);
-    crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let name = args.method.name(&checkpoint, k);
-    let md = format!("{}\n{}\n", report.markdown(&name), cfg.describe());
+    let opts = RunOptions {
+        batch: args.batch,
+        limit: args.limit,
+        overlays: args.overlays,
+        overlay_dir: PathBuf::from(format!("{}-overlays", stem.display())),
+        venv: venv.map(Path::to_path_buf),
+    };
+    let model = Discoverer {
+        module: &module,
+        models: &models,
+        image_size: info.models.image_size,
+        device,
+    };
+    let report = discovery::run(&source, method, &discovery_config(&args), &model, &opts)?;
+    crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    let md = report.markdown(&method.row_name(&checkpoint, module.cfg.num_slots));
     crate::util::fs::atomic_write(&stem.with_extension("md"), md.as_bytes())?;
     print!("{md}");
+    let unit = if report.episodes.is_some() {
+        "frames"
+    } else {
+        "images"
+    };
     println!(
-        "wrote {} ({} images), overlays in {}",
+        "wrote {} ({} {unit}), overlays in {}",
         args.out.display(),
-        n,
-        overlay_dir.display()
-    );
-    Ok(())
-}
-
-/// The method's entry in the metrics JSON.
-fn method_json(m: MethodArg) -> serde_json::Value {
-    match m {
-        MethodArg::Slots => serde_json::json!("slots"),
-        MethodArg::Kmeans => {
-            serde_json::json!({"kmeans": {"init": "k-means++", "max_iters": MAX_ITERS}})
-        }
-        MethodArg::Sam => serde_json::json!("sam"),
-    }
-}
-
-/// An overlay legend with every mask unconditioned (k-means clusters).
-fn unconditioned_legend(k: usize) -> SlotLegend {
-    SlotLegend {
-        nouns: vec![None; k],
-        bound: vec![None; k],
-    }
-}
-
-/// `--dataset episodes`: every `--frame-stride`-th frame of each episode, its slots conditioned on
-/// the episode instruction's nouns + "robot arm" (at most K; "robot arm" always kept), each noun
-/// bound to the entity it names for binding hits. The robot arm's binding is also scored alone
-/// (`robot_arm_binding_hits`): does the slot conditioned on "robot arm" cover the arm?
-fn run_episodes(
-    args: &Args,
-    checkpoint: &Path,
-    module: &StormModule,
-    models: &FrozenModels,
-    image_size: usize,
-    device: &Device,
-    venv: Option<&Path>,
-) -> Result<()> {
-    use crate::envs::nouns::{nouns, ROBOT};
-    let store = EpisodeStore::open(&args.root)?;
-    if store.info.masks.is_none() {
-        bail!(
-            "{}: the episodes were recorded without instance masks; collect them with `storm collect --masks`",
-            args.root.display()
-        );
-    }
-    let camera = args
-        .camera
-        .clone()
-        .unwrap_or_else(|| store.info.cameras[0].clone());
-    if !store.info.cameras.contains(&camera) {
-        bail!(
-            "{}: no camera `{camera}`; it has {}",
-            args.root.display(),
-            store.info.cameras.join(", ")
-        );
-    }
-    crate::envs::python::start(venv)?;
-    let mut cfg = discovery_config(args);
-    // k-means has no conditioning: nothing binds.
-    cfg.condition &= args.method == MethodArg::Slots;
-    let k = module.cfg.num_slots;
-    let pre = input_preprocess(models, cfg.protocol, image_size);
-    let mut acc = MetricAccumulator::new(cfg.metric);
-    let mut acc_robot = MetricAccumulator::new(cfg.metric);
-    let stem = args.out.with_extension("");
-    let overlay_dir = PathBuf::from(format!("{}-overlays", stem.display()));
-    let limit = args.limit.unwrap_or(usize::MAX);
-    let mut scored = 0usize;
-    let mut ids = Vec::new();
-    let mut conditioning = serde_json::Map::new();
-    for i in 0..store.len() {
-        if scored >= limit {
-            break;
-        }
-        let path = store.path(i).expect("index in range");
-        let entities = read_mask_entities(&path)?.ok_or_else(|| {
-            anyhow!(
-                "{}: no entity table (storm.masks) in the header",
-                path.display()
-            )
-        })?;
-        let ep = store.load(i)?;
-        let mut words = if cfg.condition {
-            nouns(&ep.meta.instruction)?
-        } else {
-            Vec::new()
-        };
-        if words.len() > k {
-            // Keep the first K-1 nouns of the instruction and the robot arm, always last.
-            words.truncate(k - 1);
-            words.push(ROBOT.to_string());
-        }
-        conditioning.insert(ep.meta.task.clone(), serde_json::json!(words));
-        let mut recs = episode_records(&ep, &entities, &camera, args.frame_stride)?;
-        recs.truncate(limit - scored);
-        for chunk in recs.chunks(args.batch.max(1)) {
-            let refs: Vec<&ImageRecord> = chunk.iter().collect();
-            let images: Vec<_> = chunk.iter().map(|r| &r.image).collect();
-            let feats = models
-                .dinov2_features_with(&pre, &images, device)
-                .map_err(|e| anyhow!("{e}"))?;
-            let (masks, shape) = match args.method {
-                MethodArg::Slots => {
-                    let init = models
-                        .noun_init(&vec![words.clone(); chunk.len()], k, device)
-                        .map_err(|e| anyhow!("{e}"))?;
-                    predict_masks(module, models, &feats, &init, &cfg)
-                        .map_err(|e| anyhow!("{e}"))?
-                }
-                MethodArg::Kmeans => kmeans_masks(&feats, models.grid, k, cfg.seed, scored)?,
-                MethodArg::Sam => unreachable!("--method sam returns at the top of run"),
-            };
-            let selected: Vec<Vec<i64>> = chunk
-                .iter()
-                .map(|r| {
-                    let mut s = bind_nouns(&words, &r.names);
-                    s.resize(k, -1);
-                    s
-                })
-                .collect();
-            let robot: Vec<Vec<i64>> = selected
-                .iter()
-                .map(|s| {
-                    s.iter()
-                        .enumerate()
-                        .map(|(j, &v)| {
-                            if words.get(j).map(String::as_str) == Some(ROBOT) {
-                                v
-                            } else {
-                                -1
-                            }
-                        })
-                        .collect()
-                })
-                .collect();
-            let sel = cfg.condition.then_some(selected.as_slice());
-            score_masks(&masks, &shape, &refs, sel, &cfg, &mut acc).map_err(|e| anyhow!("{e}"))?;
-            let sel = cfg.condition.then_some(robot.as_slice());
-            score_masks(&masks, &shape, &refs, sel, &cfg, &mut acc_robot)
-                .map_err(|e| anyhow!("{e}"))?;
-            let per = shape[1] * shape[2] * shape[3];
-            for (j, rec) in chunk.iter().enumerate() {
-                let idx = scored + j;
-                if idx < args.overlays {
-                    // The legend as the slots were conditioned: noun j on slot j, bound to the
-                    // entity it names.
-                    let legend = SlotLegend {
-                        nouns: (0..k).map(|i| words.get(i).cloned()).collect(),
-                        bound: (0..k)
-                            .map(|i| usize::try_from(selected[j][i]).ok())
-                            .collect(),
-                    };
-                    let img = overlay(
-                        &rec.image,
-                        &rec.masks,
-                        &legend,
-                        &masks[j * per..(j + 1) * per],
-                        shape[1],
-                        (shape[2], shape[3]),
-                        rec.image.height.min(224),
-                        device,
-                    )
-                    .map_err(|e| anyhow!("{e}"))?;
-                    save_overlay(&overlay_dir, idx, &rec.id, &img).map_err(|e| anyhow!("{e}"))?;
-                }
-            }
-            ids.extend(chunk.iter().map(|r| r.id.clone()));
-            scored += chunk.len();
-        }
-    }
-    if scored == 0 {
-        bail!("{}: no frames to score", args.root.display());
-    }
-    let mut report = MetricsReport::new(&acc);
-    // Frame ids (`task/ep<slot>/t<frame>`), so that spreads can be taken per episode.
-    report.per_image.image_id = Some(ids);
-    let robot = MetricsReport::new(&acc_robot);
-    let mut json = serde_json::to_value(&report)?;
-    json["robot_arm_binding_hits"] = serde_json::json!(robot.binding_hits);
-    json["precision"] = serde_json::json!(crate::nn::precision::current().as_str());
-    json["robot_arm_conditioned"] = serde_json::json!(robot.counts.conditioned_slots);
-    json["episodes"] = serde_json::json!({
-        "root": args.root.display().to_string(),
-        "camera": camera,
-        "frame_stride": args.frame_stride,
-        "frames": scored,
-        "nouns": conditioning,
-    });
-    json["discovery"] = serde_json::json!({
-        "description": cfg.describe(),
-        "method": method_json(args.method),
-    });
-    crate::util::fs::atomic_write(&args.out, serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let name = args.method.name(checkpoint, k);
-    let mut md = report.markdown(&name);
-    if let Some(h) = robot.binding_hits {
-        md.push_str(&format!(
-            "\n\"robot arm\" binding hits: {:.1}% of {} frames\n",
-            100.0 * h,
-            robot.counts.conditioned_slots.unwrap_or(0)
-        ));
-    }
-    crate::util::fs::atomic_write(&stem.with_extension("md"), md.as_bytes())?;
-    print!("{md}");
-    println!(
-        "wrote {} ({scored} frames), overlays in {}",
-        args.out.display(),
-        overlay_dir.display()
+        report.scored(),
+        opts.overlay_dir.display()
     );
     Ok(())
 }

@@ -26,6 +26,12 @@ use crate::pipeline::{FrozenModels, Result};
 use crate::slots::{noun_rng, SlotInit, SlotOutput, StormModule};
 use crate::util::rng::Rng;
 
+mod run;
+pub use run::{
+    run, Discoverer, DiscoveryError, DiscoveryReport, EpisodesEntry, EpisodesReport, Method,
+    MethodEntry, ProtocolEntry, RunOptions, Source,
+};
+
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum MaskSource {
@@ -46,7 +52,7 @@ pub enum Protocol {
     Full,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DiscoveryConfig {
     pub masks: MaskSource,
     pub protocol: Protocol,

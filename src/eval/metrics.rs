@@ -287,7 +287,7 @@ pub fn binding_hits(t: &Contingency, selected: &[i64]) -> (u64, u64) {
 }
 
 /// Protocol switches. The default reproduces OCLF's paper evaluation.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MetricConfig {
     /// FG-ARI counts only images with at least this many GT objects (kept pixels). 0 = every
     /// image, empty ones scoring 1.0 (OCLF); 2 = CTRL-O's `instance_ari_min2`

@@ -3,13 +3,15 @@
 
 use std::path::Path;
 
-use serde::Serialize;
+use std::borrow::Cow;
+
+use serde::{Deserialize, Serialize};
 
 use super::metrics::{ImageScores, MetricAccumulator, MetricConfig, MetricSummary};
 use super::MetricError;
 
 /// Per-image values, one entry per image in input order; `null` where the image does not count.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PerImage {
     /// The dataset's id of each image (`storm discover`), so a value can be traced to its file.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -25,7 +27,7 @@ pub struct PerImage {
 
 /// The JSON written by `storm eval-masks`: dataset values at the top (fractions in [0, 1], as
 /// OCLF's `compute` returns them), counts, the protocol switches, and per-image values.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct MetricsReport {
     pub fg_ari: Option<f64>,
     pub mbo_instance: Option<f64>,
@@ -35,11 +37,11 @@ pub struct MetricsReport {
     pub binding_hits: Option<f64>,
     pub counts: Counts,
     pub config: MetricConfig,
-    pub protocol: &'static str,
+    pub protocol: Cow<'static, str>,
     pub per_image: PerImage,
 }
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Counts {
     pub images: usize,
     pub images_fg_ari: usize,
@@ -74,7 +76,7 @@ impl MetricsReport {
                 conditioned_slots: has_binding.then_some(s.conditioned_slots),
             },
             config: *acc.config(),
-            protocol: PROTOCOL,
+            protocol: Cow::Borrowed(PROTOCOL),
             per_image: PerImage {
                 image_id: None,
                 fg_ari: images.iter().map(|i| i.fg_ari).collect(),
