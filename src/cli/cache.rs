@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use anyhow::{anyhow, Result};
 use candle_core::Device;
 
-use super::pretrain::open_and_cache;
+use super::open_and_cache;
 use crate::train::pretrain::PretrainConfig;
 
 #[derive(Debug, clap::Args)]

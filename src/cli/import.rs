@@ -44,7 +44,7 @@ pub struct Args {
 /// it) or `python3` on PATH; it writes into a temporary directory that is renamed into the cache
 /// only once the download is complete.
 pub fn cached_wheel(venv: Option<&Path>) -> Result<PathBuf> {
-    let dir = super::pretrain::default_cache_dir().join("wheels");
+    let dir = crate::util::dirs::default_cache_dir().join("wheels");
     let wheel = dir.join(WHEEL_FILE);
     if wheel.is_file() {
         return Ok(wheel);

@@ -87,6 +87,43 @@ pub struct PythonArgs {
     pub python_venv: Option<std::path::PathBuf>,
 }
 
+/// The nouns that condition the slots on an instruction: spaCy's (in the venv, started here),
+/// plus "robot arm", as stage 1 on episodes and stage 2 both use them.
+fn instruction_nouns(
+    venv: Option<&std::path::Path>,
+) -> anyhow::Result<impl Fn(&str) -> crate::pipeline::Result<Vec<String>>> {
+    crate::envs::python::start(venv)?;
+    Ok(|instruction: &str| {
+        crate::envs::nouns::nouns(instruction)
+            .map_err(|e| crate::pipeline::Error::Other(Box::new(e)))
+    })
+}
+
+/// [`crate::train::pretrain::open_and_cache`] with the config's cache folder and, for episodes,
+/// spaCy's nouns (`storm pretrain` and `storm cache`).
+fn open_and_cache(
+    cfg: &crate::train::pretrain::PretrainConfig,
+    data: &[std::path::PathBuf],
+    device: &candle_core::Device,
+    venv: Option<&std::path::Path>,
+    quiet: bool,
+) -> anyhow::Result<(
+    crate::train::pretrain::Frozen,
+    usize,
+    Vec<crate::train::pretrain::Scene>,
+    Vec<crate::train::pretrain::Scene>,
+)> {
+    use crate::train::pretrain::DatasetFormat;
+    let no_nouns = |_: &str| -> crate::pipeline::Result<Vec<String>> { Ok(Vec::new()) };
+    let cache_root = cfg.run.cache_root();
+    Ok(if cfg.data.format == DatasetFormat::Episodes {
+        let nouns_of = instruction_nouns(venv)?;
+        crate::train::pretrain::open_and_cache(cfg, data, &cache_root, nouns_of, device, quiet)?
+    } else {
+        crate::train::pretrain::open_and_cache(cfg, data, &cache_root, no_nouns, device, quiet)?
+    })
+}
+
 /// A top-level flag moves into the subcommand's own one (which wins); a command the flag does
 /// nothing for refuses it rather than ignoring it.
 fn merge<T>(

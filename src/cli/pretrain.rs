@@ -3,12 +3,11 @@
 
 use std::path::PathBuf;
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use candle_core::Device;
 
 use crate::checkpoint::RunDir;
-use crate::data::{Dataset, Format};
-use crate::train::pretrain::{self, DatasetFormat, Frozen, PretrainConfig, PretrainOptions, Scene};
+use crate::train::pretrain::{self, PretrainConfig, PretrainOptions, Scene};
 use crate::train::run::start_run;
 
 #[derive(Debug, clap::Args)]
@@ -48,21 +47,6 @@ pub struct Args {
     pub precision: super::PrecisionArgs,
 }
 
-pub fn open_dataset(
-    format: DatasetFormat,
-    root: &std::path::Path,
-    ann: Option<&std::path::Path>,
-) -> Result<Dataset> {
-    let f = match format {
-        DatasetFormat::Coco => Format::Coco,
-        DatasetFormat::Vgcoco => Format::VgCoco,
-        DatasetFormat::Episodes => {
-            bail!("episodes are read by pretrain::load_episodes, not as an image dataset")
-        }
-    };
-    Ok(Dataset::open(f, root, ann)?)
-}
-
 pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Result<()> {
     let run_dir = RunDir::new(&args.out);
     let adjust = |c: &mut PretrainConfig| {
@@ -99,7 +83,8 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
             if start.resume { ", resuming" } else { "" }
         );
     }
-    let (frozen, _, train, val) = open_and_cache(&cfg, &args.data, device, venv, args.quiet)?;
+    let (frozen, _, train, val) =
+        super::open_and_cache(&cfg, &args.data, device, venv, args.quiet)?;
     let train: Vec<&Scene> = train.iter().collect();
     let val: Vec<&Scene> = val.iter().collect();
     frozen
@@ -149,53 +134,6 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
     Ok(())
 }
 
-/// Open the dataset in `data` (one folder, or several `storm collect` folders) and the frozen
-/// models with their caches, read every record once and cache what is missing (shared by `storm
-/// pretrain` and `storm cache`). Also returns how many images were cached before.
-pub fn open_and_cache(
-    cfg: &PretrainConfig,
-    data: &[PathBuf],
-    device: &Device,
-    venv: Option<&std::path::Path>,
-    quiet: bool,
-) -> Result<(Frozen, usize, Vec<Scene>, Vec<Scene>)> {
-    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
-    if cfg.data.format == DatasetFormat::Episodes {
-        if cfg.data.ann.is_some() {
-            bail!("data.ann: episodes carry their own metadata; drop it");
-        }
-        crate::envs::python::start(venv)?;
-        let mut frozen =
-            Frozen::open(cfg, &cache_root, device).map_err(|e| anyhow::anyhow!("{e}"))?;
-        let before = frozen.feature_cache.len();
-        // The nouns that condition the slots: spaCy over each instruction, plus "robot arm",
-        // as for stage 2 (`storm train-policy`).
-        let nouns_of = |instruction: &str| {
-            crate::envs::nouns::nouns(instruction)
-                .map_err(|e| crate::pipeline::Error::Other(Box::new(e)))
-        };
-        let (train, val) = pretrain::load_episodes(&mut frozen, cfg, data, nouns_of, device, quiet)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-        return Ok((frozen, before, train, val));
-    }
-    let [data] = data else {
-        bail!(
-            "--data: {} folders given; data.format = \"{}\" reads one (several are for \"episodes\")",
-            data.len(),
-            format!("{:?}", cfg.data.format).to_lowercase()
-        );
-    };
-    let ann = cfg.data.ann.as_ref().map(|a| data.join(a));
-    let ds = open_dataset(cfg.data.format, data, ann.as_deref())
-        .with_context(|| format!("opening the dataset in {}", data.display()))?;
-    let mut frozen = Frozen::open(cfg, &cache_root, device).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let before = frozen.feature_cache.len();
-    let (train, val) =
-        pretrain::load_cached(&mut frozen, cfg, ds.len(), |i| ds.record(i), device, quiet)
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-    Ok((frozen, before, train, val))
-}
-
 /// The `--data` folders as one line.
 pub fn data_list(data: &[PathBuf]) -> String {
     data.iter()
@@ -204,15 +142,5 @@ pub fn data_list(data: &[PathBuf]) -> String {
         .join(", ")
 }
 
-/// `$STORM_CACHE`, else `$XDG_CACHE_HOME/storm`, else `~/.cache/storm`.
-pub fn default_cache_dir() -> PathBuf {
-    if let Some(p) = std::env::var_os("STORM_CACHE") {
-        return PathBuf::from(p);
-    }
-    if let Some(p) = std::env::var_os("XDG_CACHE_HOME") {
-        return PathBuf::from(p).join("storm");
-    }
-    std::env::var_os("HOME")
-        .map(|h| PathBuf::from(h).join(".cache/storm"))
-        .unwrap_or_else(|| PathBuf::from(".storm-cache"))
-}
+// `storm bench` finds the cache folder here.
+pub use crate::util::dirs::default_cache_dir;

@@ -6,9 +6,7 @@ use anyhow::{bail, Result};
 use candle_core::Device;
 
 use super::discover::BackboneArgs;
-use super::pretrain::default_cache_dir;
 use crate::checkpoint::RunDir;
-use crate::envs::{nouns, python};
 use crate::policy::visual::VisualKind;
 use crate::train::policy::{self, PolicyTrainConfig, PolicyTrainOptions};
 use crate::train::run::start_run;
@@ -113,12 +111,8 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         rerun: args.rerun.clone(),
         backbones: args.backbones.overrides(),
     };
-    let cache_root = cfg.run.cache_dir.clone().unwrap_or_else(default_cache_dir);
-    // The nouns that condition the slots: spaCy over each instruction, plus "robot arm".
-    python::start(venv)?;
-    let nouns_of = |instruction: &str| {
-        nouns::nouns(instruction).map_err(|e| crate::pipeline::Error::Other(Box::new(e)))
-    };
+    let cache_root = cfg.run.cache_root();
+    let nouns_of = super::instruction_nouns(venv)?;
     let (trainer, s) = policy::fit_policy(
         &cfg,
         &demos_dir,

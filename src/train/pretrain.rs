@@ -284,6 +284,48 @@ pub fn load_cached<E: Into<Error>>(
     Ok((train, val))
 }
 
+/// Open the dataset in `data` (one folder, or several `storm collect` folders) and the frozen
+/// models with their caches under `cache_root`, read every record once and cache what is missing
+/// (`storm pretrain` and `storm cache`). `nouns_of` gives an episode instruction's nouns, as for
+/// [`load_episodes`]. Also returns how many images were cached before.
+pub fn open_and_cache(
+    cfg: &PretrainConfig,
+    data: &[PathBuf],
+    cache_root: &Path,
+    nouns_of: impl FnMut(&str) -> Result<Vec<String>>,
+    device: &Device,
+    quiet: bool,
+) -> Result<(Frozen, usize, Vec<Scene>, Vec<Scene>)> {
+    if cfg.data.format == DatasetFormat::Episodes {
+        if cfg.data.ann.is_some() {
+            return Err(err("data.ann: episodes carry their own metadata; drop it"));
+        }
+        let mut frozen = Frozen::open(cfg, cache_root, device)?;
+        let before = frozen.feature_cache.len();
+        let (train, val) = load_episodes(&mut frozen, cfg, data, nouns_of, device, quiet)?;
+        return Ok((frozen, before, train, val));
+    }
+    let [data] = data else {
+        return Err(err(format!(
+            "--data: {} folders given; data.format = \"{}\" reads one (several are for \"episodes\")",
+            data.len(),
+            format!("{:?}", cfg.data.format).to_lowercase()
+        )));
+    };
+    let format = match cfg.data.format {
+        DatasetFormat::Coco => crate::data::Format::Coco,
+        DatasetFormat::Vgcoco => crate::data::Format::VgCoco,
+        DatasetFormat::Episodes => unreachable!("read by load_episodes above"),
+    };
+    let ann = cfg.data.ann.as_ref().map(|a| data.join(a));
+    let ds = crate::data::Dataset::open(format, data, ann.as_deref())
+        .map_err(|e| err(format!("opening the dataset in {}: {e}", data.display())))?;
+    let mut frozen = Frozen::open(cfg, cache_root, device)?;
+    let before = frozen.feature_cache.len();
+    let (train, val) = load_cached(&mut frozen, cfg, ds.len(), |i| ds.record(i), device, quiet)?;
+    Ok((frozen, before, train, val))
+}
+
 /// Stage-1 scenes from `storm collect` folders: every `data.frame_stride`-th frame of each
 /// episode of each folder in `roots` (in that order; tasks and shifts mix freely), its nouns those
 /// of its instruction (spaCy) + "robot arm", the conditioning stage 2 gives the same frames

@@ -62,6 +62,15 @@ pub struct RunConfig {
     pub precision: crate::nn::Precision,
 }
 
+impl RunConfig {
+    /// The feature cache folder: `cache_dir`, else [`crate::util::dirs::default_cache_dir`].
+    pub fn cache_root(&self) -> std::path::PathBuf {
+        self.cache_dir
+            .clone()
+            .unwrap_or_else(crate::util::dirs::default_cache_dir)
+    }
+}
+
 /// Where a loop is in its data: the epoch and the position in that epoch's permutation. The
 /// permutation is a function of (seed, epoch), so two numbers resume the order exactly.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]

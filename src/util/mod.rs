@@ -4,6 +4,7 @@
 pub mod checksum;
 pub mod config;
 pub mod device;
+pub mod dirs;
 pub mod font;
 pub mod fs;
 pub mod hash;
