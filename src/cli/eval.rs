@@ -74,18 +74,8 @@ pub struct Args {
     /// Row name in tables (default: the policy's name).
     #[arg(long)]
     pub name: Option<String>,
-    /// Steps per episode (default: the suite's, else 500 MetaWorld, 600 LIBERO).
-    #[arg(long)]
-    pub horizon: Option<usize>,
-    /// Cameras (default: corner4 for MetaWorld; agentview,robot0_eye_in_hand for LIBERO).
-    #[arg(long, value_delimiter = ',')]
-    pub cameras: Option<Vec<String>>,
-    /// Image size (default: 224 MetaWorld, 128 LIBERO).
-    #[arg(long)]
-    pub size: Option<usize>,
-    /// Render recipe: fast or default (MetaWorld's default: fast; LIBERO: default only).
-    #[arg(long)]
-    pub render: Option<String>,
+    #[command(flatten)]
+    pub sim: super::SimArgs,
     /// End an episode at its first success (the success-rate protocol).
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub stop_at_success: bool,
@@ -127,27 +117,9 @@ fn manifest(args: &Args, venv: Option<&Path>) -> Result<Manifest> {
         (Some(s), None) => s.libero_suite.clone(),
         (None, l) => l.clone(),
     };
-    let horizon = args.horizon.or(suite.as_ref().and_then(|s| s.horizon));
-    if let Some(info) = &learned {
-        if info.env != env {
-            bail!(
-                "{policy}: trained on {} demonstrations, this evaluation is in {env}",
-                info.env
-            );
-        }
-    }
-    let cameras = args
-        .cameras
-        .clone()
-        .or_else(|| learned.as_ref().map(|i| vec![i.camera.clone()]));
-    let sim = SimSettings::resolve(
-        &env,
-        libero_suite.as_deref(),
-        cameras.as_deref(),
-        args.size.or(learned.as_ref().map(|i| i.image_size)),
-        args.render.as_deref(),
-        horizon,
-    )?;
+    let horizon = suite.as_ref().and_then(|s| s.horizon);
+    let request = args.sim.request(&env, libero_suite.as_deref(), horizon);
+    let sim = SimSettings::for_policy(&policy, learned.as_ref(), &request)?;
     if sim.libero_suite.is_some() {
         // LIBERO's task list comes from its BDDL files, in LIBERO's own venv.
         python::start_in(venv, python::Venv::Libero)?;

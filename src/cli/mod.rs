@@ -87,6 +87,45 @@ pub struct PythonArgs {
     pub python_venv: Option<std::path::PathBuf>,
 }
 
+/// Cameras, frame size, render recipe and horizon of the episodes a command plays (`storm
+/// rollout`, `storm eval`); unset, a trained policy's camera and size, else the simulator's.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct SimArgs {
+    /// Cameras (default: a trained policy's; else corner4 for MetaWorld;
+    /// agentview,robot0_eye_in_hand for LIBERO).
+    #[arg(long, value_delimiter = ',')]
+    pub cameras: Option<Vec<String>>,
+    /// Image size (default: a trained policy's; else 224 MetaWorld, 128 LIBERO).
+    #[arg(long)]
+    pub size: Option<usize>,
+    /// Render recipe: fast or default (MetaWorld's default: fast; LIBERO renders with
+    /// robosuite's own renderer, `default` only).
+    #[arg(long)]
+    pub render: Option<String>,
+    /// Steps per episode (default: the suite's, else 500 MetaWorld, 600 LIBERO).
+    #[arg(long)]
+    pub horizon: Option<usize>,
+}
+
+impl SimArgs {
+    /// The request in `env` (`horizon`: this flag, else the suite's).
+    fn request<'a>(
+        &'a self,
+        env: &'a str,
+        libero_suite: Option<&'a str>,
+        horizon: Option<usize>,
+    ) -> crate::eval::sim::SimRequest<'a> {
+        crate::eval::sim::SimRequest {
+            env,
+            libero_suite,
+            cameras: self.cameras.as_deref(),
+            size: self.size,
+            render: self.render.as_deref(),
+            horizon: self.horizon.or(horizon),
+        }
+    }
+}
+
 /// The nouns that condition the slots on an instruction: spaCy's (in the venv, started here),
 /// plus "robot arm", as stage 1 on episodes and stage 2 both use them.
 fn instruction_nouns(

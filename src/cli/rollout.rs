@@ -24,11 +24,8 @@ use serde_json::json;
 use crate::data::episodes::{DatasetInfo, EpisodeMeta, EpisodeWriter};
 use crate::envs::{libero, metaworld, python, EpisodeSpec, Shift};
 use crate::eval::rollout::{learned_info, play_episode, policy_for, EpisodeOptions};
-use crate::eval::sim::SimSettings;
+use crate::eval::sim::{SimSettings, ENVS};
 use crate::util::log::MetricsLog;
-
-/// The simulators `--env` names.
-const ENVS: &[&str] = &["metaworld", "libero"];
 
 /// LIBERO runs in its own venv (`.venv-libero`), found without `--python-venv`.
 fn venv_for(env: &str) -> python::Venv {
@@ -64,19 +61,8 @@ pub struct Args {
     /// Visual shift: none, lighting:dark|bright|coloured|side, texture, distractors:easy|medium|hard.
     #[arg(long, default_value = "none")]
     pub shift: Shift,
-    /// Cameras (default: corner4 for MetaWorld; agentview,robot0_eye_in_hand for LIBERO).
-    #[arg(long, value_delimiter = ',')]
-    pub cameras: Option<Vec<String>>,
-    /// Image size (default: 224 MetaWorld, 128 LIBERO).
-    #[arg(long)]
-    pub size: Option<usize>,
-    /// Render recipe: fast or default (MetaWorld's default: fast; LIBERO renders with
-    /// robosuite's own renderer, `default` only).
-    #[arg(long)]
-    pub render: Option<String>,
-    /// Steps per episode (default: 500 MetaWorld, 600 LIBERO).
-    #[arg(long)]
-    pub horizon: Option<usize>,
+    #[command(flatten)]
+    pub sim: super::SimArgs,
     /// Stop an episode at its first success (the success-rate protocol) instead of playing on.
     #[arg(long, default_value_t = true, action = clap::ArgAction::Set)]
     pub stop_at_success: bool,
@@ -130,28 +116,8 @@ pub fn run(args: Args, device: &candle_core::Device, venv: Option<&Path>) -> Res
         crate::viz::ensure_built(dir)?;
     }
     let learned = learned_info(&args.policy)?;
-    if let Some(info) = &learned {
-        if info.env != args.env {
-            bail!(
-                "{}: trained on {} demonstrations, --env is {}",
-                args.policy,
-                info.env,
-                args.env
-            );
-        }
-    }
-    let cameras = args
-        .cameras
-        .clone()
-        .or_else(|| learned.as_ref().map(|i| vec![i.camera.clone()]));
-    let settings = SimSettings::resolve(
-        &args.env,
-        args.suite.as_deref(),
-        cameras.as_deref(),
-        args.size.or(learned.as_ref().map(|i| i.image_size)),
-        args.render.as_deref(),
-        args.horizon,
-    )?;
+    let request = args.sim.request(&args.env, args.suite.as_deref(), None);
+    let settings = SimSettings::for_policy(&args.policy, learned.as_ref(), &request)?;
     if args.env == "metaworld" {
         metaworld::instruction(&args.task)?;
     }

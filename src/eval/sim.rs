@@ -27,7 +27,48 @@ pub struct SimSettings {
     pub horizon: usize,
 }
 
+/// The settings a run asks for (`None`: the policy's, else the simulator's default).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SimRequest<'a> {
+    pub env: &'a str,
+    pub libero_suite: Option<&'a str>,
+    pub cameras: Option<&'a [String]>,
+    pub size: Option<usize>,
+    pub render: Option<&'a str>,
+    pub horizon: Option<usize>,
+}
+
 impl SimSettings {
+    /// The settings to run `policy` with: a `storm train-policy` folder (`learned`) must have
+    /// learned in the requested simulator, and its camera and frame size are the defaults
+    /// (`storm rollout` and `storm eval` both resolve a policy's settings here).
+    pub fn for_policy(
+        policy: &str,
+        learned: Option<&crate::policy::export::PolicyInfo>,
+        req: &SimRequest,
+    ) -> Result<Self, EvalError> {
+        if let Some(info) = learned {
+            if info.env != req.env {
+                return Err(EvalError::Usage(format!(
+                    "{policy}: trained on {} demonstrations, this run is in {}",
+                    info.env, req.env
+                )));
+            }
+        }
+        let cameras = req
+            .cameras
+            .map(<[String]>::to_vec)
+            .or_else(|| learned.map(|i| vec![i.camera.clone()]));
+        Self::resolve(
+            req.env,
+            req.libero_suite,
+            cameras.as_deref(),
+            req.size.or(learned.map(|i| i.image_size)),
+            req.render,
+            req.horizon,
+        )
+    }
+
     /// Fill in what is not given with the simulator's defaults: MetaWorld corner4 at 224², the
     /// fast recipe, horizon 500; LIBERO both cameras at 128², robosuite's renderer, horizon 600.
     pub fn resolve(
