@@ -18,10 +18,13 @@ mod report;
 mod rollout;
 mod segment;
 mod serve;
+mod shared;
 mod synth;
 mod train_policy;
 
 use clap::{Parser, Subcommand};
+use shared::{instruction_nouns, open_and_cache};
+pub use shared::{RunArgs, SimArgs};
 
 #[derive(Debug, Parser)]
 #[command(
@@ -85,82 +88,6 @@ pub struct PythonArgs {
     /// repository; LIBERO: $STORM_LIBERO_VENV, else .venv-libero); made by scripts/setup-*.sh.
     #[arg(long)]
     pub python_venv: Option<std::path::PathBuf>,
-}
-
-/// Cameras, frame size, render recipe and horizon of the episodes a command plays (`storm
-/// rollout`, `storm eval`); unset, a trained policy's camera and size, else the simulator's.
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct SimArgs {
-    /// Cameras (default: a trained policy's; else corner4 for MetaWorld;
-    /// agentview,robot0_eye_in_hand for LIBERO).
-    #[arg(long, value_delimiter = ',')]
-    pub cameras: Option<Vec<String>>,
-    /// Image size (default: a trained policy's; else 224 MetaWorld, 128 LIBERO).
-    #[arg(long)]
-    pub size: Option<usize>,
-    /// Render recipe: fast or default (MetaWorld's default: fast; LIBERO renders with
-    /// robosuite's own renderer, `default` only).
-    #[arg(long)]
-    pub render: Option<String>,
-    /// Steps per episode (default: the suite's, else 500 MetaWorld, 600 LIBERO).
-    #[arg(long)]
-    pub horizon: Option<usize>,
-}
-
-impl SimArgs {
-    /// The request in `env` (`horizon`: this flag, else the suite's).
-    fn request<'a>(
-        &'a self,
-        env: &'a str,
-        libero_suite: Option<&'a str>,
-        horizon: Option<usize>,
-    ) -> crate::eval::sim::SimRequest<'a> {
-        crate::eval::sim::SimRequest {
-            env,
-            libero_suite,
-            cameras: self.cameras.as_deref(),
-            size: self.size,
-            render: self.render.as_deref(),
-            horizon: self.horizon.or(horizon),
-        }
-    }
-}
-
-/// The nouns that condition the slots on an instruction: spaCy's (in the venv, started here),
-/// plus "robot arm", as stage 1 on episodes and stage 2 both use them.
-fn instruction_nouns(
-    venv: Option<&std::path::Path>,
-) -> anyhow::Result<impl Fn(&str) -> crate::pipeline::Result<Vec<String>>> {
-    crate::envs::python::start(venv)?;
-    Ok(|instruction: &str| {
-        crate::envs::nouns::nouns(instruction)
-            .map_err(|e| crate::pipeline::Error::Other(Box::new(e)))
-    })
-}
-
-/// [`crate::train::pretrain::open_and_cache`] with the config's cache folder and, for episodes,
-/// spaCy's nouns (`storm pretrain` and `storm cache`).
-fn open_and_cache(
-    cfg: &crate::train::pretrain::PretrainConfig,
-    data: &[std::path::PathBuf],
-    device: &candle_core::Device,
-    venv: Option<&std::path::Path>,
-    quiet: bool,
-) -> anyhow::Result<(
-    crate::train::pretrain::Frozen,
-    usize,
-    Vec<crate::train::pretrain::Scene>,
-    Vec<crate::train::pretrain::Scene>,
-)> {
-    use crate::train::pretrain::DatasetFormat;
-    let no_nouns = |_: &str| -> crate::pipeline::Result<Vec<String>> { Ok(Vec::new()) };
-    let cache_root = cfg.run.cache_root();
-    Ok(if cfg.data.format == DatasetFormat::Episodes {
-        let nouns_of = instruction_nouns(venv)?;
-        crate::train::pretrain::open_and_cache(cfg, data, &cache_root, nouns_of, device, quiet)?
-    } else {
-        crate::train::pretrain::open_and_cache(cfg, data, &cache_root, no_nouns, device, quiet)?
-    })
 }
 
 /// A top-level flag moves into the subcommand's own one (which wins); a command the flag does

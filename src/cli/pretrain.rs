@@ -22,15 +22,8 @@ pub struct Args {
     /// Run folder: config, metrics.jsonl, checkpoints, and the exported module.
     #[arg(long)]
     pub out: PathBuf,
-    /// Total training steps (overrides optim.steps; 0 writes the untrained module).
-    #[arg(long)]
-    pub steps: Option<u64>,
-    /// Continue the run in --out from its last checkpoint.
-    #[arg(long)]
-    pub resume: bool,
-    /// Stop after this step as an interruption would (the schedule still spans optim.steps).
-    #[arg(long)]
-    pub stop_at: Option<u64>,
+    #[command(flatten)]
+    pub run: super::RunArgs,
     /// Hide the header line and the progress (bar on a terminal, lines in a log).
     #[arg(long)]
     pub quiet: bool,
@@ -50,7 +43,7 @@ pub struct Args {
 pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Result<()> {
     let run_dir = RunDir::new(&args.out);
     let adjust = |c: &mut PretrainConfig| {
-        if let Some(s) = args.steps {
+        if let Some(s) = args.run.steps {
             c.optim.steps = s;
         }
         if let Some(p) = args.precision.precision {
@@ -59,7 +52,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
     };
     let start = start_run(
         &run_dir,
-        args.resume,
+        args.run.resume,
         args.config.as_deref(),
         |_| {},
         adjust,
@@ -93,7 +86,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     let opts = PretrainOptions {
         resume: start.resume,
-        stop_at: args.stop_at,
+        stop_at: args.run.stop_at,
         quiet: args.quiet,
         rerun: args.rerun.clone(),
     };

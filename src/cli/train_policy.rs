@@ -34,15 +34,8 @@ pub struct Args {
     /// the end.
     #[arg(long, value_name = "N")]
     pub val_episodes: Option<usize>,
-    /// Total training steps (overrides optim.steps).
-    #[arg(long)]
-    pub steps: Option<u64>,
-    /// Continue the run in --out from its last checkpoint.
-    #[arg(long)]
-    pub resume: bool,
-    /// Stop after this step as an interruption would (the schedule still spans optim.steps).
-    #[arg(long)]
-    pub stop_at: Option<u64>,
+    #[command(flatten)]
+    pub run: super::RunArgs,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -82,7 +75,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         }
     };
     let adjust = |c: &mut PolicyTrainConfig| {
-        if let Some(s) = args.steps {
+        if let Some(s) = args.run.steps {
             c.optim.steps = s;
         }
         if let Some(p) = args.precision.precision {
@@ -91,7 +84,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
     };
     let start = start_run(
         &run_dir,
-        args.resume,
+        args.run.resume,
         args.config.as_deref(),
         identity,
         adjust,
@@ -106,7 +99,7 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
     };
     let opts = PolicyTrainOptions {
         resume: start.resume,
-        stop_at: args.stop_at,
+        stop_at: args.run.stop_at,
         quiet: args.quiet,
         rerun: args.rerun.clone(),
         backbones: args.backbones.overrides(),
