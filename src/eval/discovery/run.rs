@@ -23,8 +23,9 @@ use crate::slots::StormModule;
 pub enum DiscoveryError {
     #[error("{path}: {message}")]
     Input { path: PathBuf, message: String },
+    /// Boxed: the model's errors are large, and every call returns this type.
     #[error(transparent)]
-    Pipeline(#[from] crate::pipeline::Error),
+    Pipeline(Box<crate::pipeline::Error>),
     #[error(transparent)]
     Data(#[from] crate::data::DataError),
     #[error(transparent)]
@@ -33,6 +34,12 @@ pub enum DiscoveryError {
     Env(#[from] crate::envs::EnvError),
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),
+}
+
+impl From<crate::pipeline::Error> for DiscoveryError {
+    fn from(e: crate::pipeline::Error) -> Self {
+        Self::Pipeline(Box::new(e))
+    }
 }
 
 fn input(path: &Path, message: impl Into<String>) -> DiscoveryError {
