@@ -357,3 +357,121 @@ fn cross_row_gradients_are_the_same_bits_on_any_thread_count() {
         }
     }
 }
+
+/// The fused attention against the composite (head split, `(B, H, Tq, Tk)` logits, softmax,
+/// product, heads concatenated), values and the gradients of q, k and v: self- and
+/// cross-attention, a causal mask, a strided q, key counts that are not a multiple of 8 or of the
+/// kernel's query block, and ViT-S's 257 tokens × 6 heads (several query blocks, in parallel).
+#[test]
+fn attention_matches_composite_with_gradients() {
+    use storm::nn::attention::{causal_mask, multi_head, multi_head_composite};
+    // (B, Tq, Tk, D, heads, causal)
+    let cases: &[(usize, usize, usize, usize, usize, bool)] = &[
+        (2, 50, 50, 64, 4, false),
+        (3, 7, 130, 48, 3, false),
+        (2, 30, 30, 32, 2, true),
+        (1, 1, 1, 8, 1, false),
+        (2, 257, 257, 384, 6, false),
+    ];
+    for (i, &(b, tq, tk, d, heads, causal)) in cases.iter().enumerate() {
+        for strided in [false, true] {
+            let seed = 700 + 10 * i as u64;
+            let q = input(&[b, tq, d], seed, strided);
+            let (k, v) = (
+                input(&[b, tk, d], seed + 1, false),
+                input(&[b, tk, d], seed + 2, false),
+            );
+            let mask = causal.then(|| causal_mask(tq, &Device::Cpu).unwrap());
+            let what = format!(
+                "attention B{b} Tq{tq} Tk{tk} D{d} H{heads} causal {causal} strided {strided}"
+            );
+            let run = |f: fn(
+                &Tensor,
+                &Tensor,
+                &Tensor,
+                usize,
+                Option<&Tensor>,
+            ) -> candle_core::Result<Tensor>| {
+                grads(&q, &[k.clone(), v.clone()], |q, p| {
+                    f(q, &p[0], &p[1], heads, mask.as_ref()).unwrap()
+                })
+            };
+            let (y1, gq1, gkv1) = run(multi_head);
+            let (y2, gq2, gkv2) = run(multi_head_composite);
+            close(&format!("{what}: value"), &y1, &y2);
+            close(&format!("{what}: dq"), &gq1, &gq2);
+            close(&format!("{what}: dk"), &gkv1[0], &gkv2[0]);
+            close(&format!("{what}: dv"), &gkv1[1], &gkv2[1]);
+        }
+    }
+}
+
+/// The fused attention's values and gradients are the same bits on 1, 2 or 3 threads (its
+/// tasks' arithmetic depends on the shapes alone), as exact resume on another `--threads` needs.
+#[test]
+fn attention_is_the_same_bits_on_any_thread_count() {
+    use storm::nn::attention::multi_head;
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let q = input(&[2, 257, 384], 800, false);
+            let (k, v) = (
+                input(&[2, 257, 384], 801, false),
+                input(&[2, 257, 384], 802, false),
+            );
+            let (y, gq, gkv) = grads(&q, &[k, v], |q, p| {
+                multi_head(q, &p[0], &p[1], 6, None).unwrap()
+            });
+            [vec![y, gq], gkv]
+                .concat()
+                .iter()
+                .map(|t| t.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .collect::<Vec<_>>()
+        })
+    };
+    let one = run(1);
+    for threads in [2, 3] {
+        assert!(one == run(threads), "1 thread vs {threads} differ");
+    }
+}
+
+/// The vectorised `exp` of the softmaxes is within 2 ulp of the correctly rounded value on
+/// [−87, 88], exact at 0, 0 below −87 and for −∞, NaN for NaN.
+#[test]
+fn vectorised_exp_is_within_two_ulp() {
+    use storm::nn::simd::exp;
+    let mut worst = 0u64;
+    let mut x = -87.0f32;
+    while x <= 88.0 {
+        let want = (x as f64).exp() as f32;
+        worst = worst.max((exp(x).to_bits() as i64 - want.to_bits() as i64).unsigned_abs());
+        x += 0.000_97;
+    }
+    assert!(worst <= 2, "worst {worst} ulp");
+    assert_eq!(exp(0.0), 1.0);
+    assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+    assert_eq!(exp(-200.0), 0.0);
+    assert!(exp(f32::NAN).is_nan());
+}
+
+/// GELU's `Φ(x)` against `erfc` in f64: within 1e-6 absolute, and within 2e-5 relative in the
+/// lower tail (where GELU is x·Φ(x) with Φ tiny; 2e-5 is what rounding x to f32 alone costs at
+/// x = −12).
+#[test]
+fn vectorised_normal_cdf_matches_erfc() {
+    use storm::nn::simd::normal_cdf;
+    let mut x = -12.0f32;
+    while x <= 12.0 {
+        let want = 0.5 * candle_core::cpu::erf::erfc_f64(-(x as f64) / std::f64::consts::SQRT_2);
+        let err = (normal_cdf(x) as f64 - want).abs();
+        assert!(
+            err <= 1e-6 || err <= 2e-5 * want,
+            "Φ({x}) = {}, want {want}",
+            normal_cdf(x)
+        );
+        x += 0.001_3;
+    }
+}
