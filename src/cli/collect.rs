@@ -70,11 +70,29 @@ pub struct Args {
     /// episodes`.
     #[arg(long)]
     pub masks: bool,
+    /// Dataset format of --out: `episodes` (storm's) or `lerobot` (LeRobot v3, AV1 video; the
+    /// episodes are collected, and resumed, in the storm folder `OUT.storm-episodes` beside it, then
+    /// exported as `storm data export --lerobot OUT` does).
+    #[arg(long, value_enum, default_value = "episodes")]
+    pub format: OutFormat,
     /// Internal: run as worker I of N (`I/N`), spawned by a parent `storm collect`.
     #[arg(long, hide = true)]
     pub worker: Option<String>,
     #[command(flatten)]
     pub python: super::PythonArgs,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OutFormat {
+    Episodes,
+    Lerobot,
+}
+
+/// The storm episode folder that `--format lerobot` collects into, beside OUT.
+pub fn lerobot_episodes_dir(out: &Path) -> PathBuf {
+    let mut name = out.file_name().unwrap_or_default().to_os_string();
+    name.push(".storm-episodes");
+    out.with_file_name(name)
 }
 
 struct Plan {
@@ -155,6 +173,30 @@ pub fn masks_info(env: &str) -> MasksInfo {
 }
 
 pub fn run(args: Args, venv: Option<&Path>) -> Result<()> {
+    if args.format == OutFormat::Lerobot {
+        let episodes = lerobot_episodes_dir(&args.out);
+        let inner = Args {
+            out: episodes.clone(),
+            format: OutFormat::Episodes,
+            ..args.clone()
+        };
+        run(inner, venv)?;
+        let ffmpeg = super::data::ffmpeg_if(true, venv)?;
+        let r = crate::data::lerobot::export(
+            &episodes,
+            &args.out,
+            &crate::data::lerobot::ExportOptions::default(),
+            ffmpeg.as_ref(),
+        )?;
+        eprintln!(
+            "LeRobot dataset {}: {} episodes, {} frames (from {})",
+            args.out.display(),
+            r.episodes,
+            r.frames,
+            episodes.display()
+        );
+        return Ok(());
+    }
     let plan = plan(&args)?;
     let writer = EpisodeWriter::create_or_open(&args.out, plan.info.clone())?;
     if let Some(w) = &args.worker {

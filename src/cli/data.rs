@@ -1,6 +1,8 @@
 //! `storm data`: look into datasets on disk. `storm data inspect` decodes every image and mask of a
 //! COCO, VG-COCO or VOC dataset, prints a summary (images, objects, names), and with `--dump` writes
 //! each decoded instance mask as a u8 H×W tensor, for comparison with other tools (pycocotools).
+//! `storm data import` brings LIBERO/robomimic HDF5 files or LeRobot v3 datasets into storm's episode
+//! format; `storm data export --lerobot` writes episodes as a LeRobot v3 dataset (`data::lerobot`).
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write as _;
@@ -22,17 +24,42 @@ pub struct Args {
 pub enum DataCommand {
     /// Decode a dataset, print a summary and optionally dump its instance masks.
     Inspect(InspectArgs),
-    /// Import LIBERO / robomimic HDF5 demonstrations (`data/demo_<i>`) into an episode dataset;
-    /// success comes from the rewards (LIBERO's files: assumed successful).
+    /// Import LIBERO / robomimic HDF5 demonstrations (`data/demo_<i>`) into an episode dataset
+    /// (success comes from the rewards; LIBERO's files: assumed successful), or a LeRobot v3
+    /// dataset (`--lerobot`).
     Import(ImportArgs),
+    /// Write an episode dataset as a LeRobot v3 dataset that lerobot's `LeRobotDataset` loads.
+    Export(ExportArgs),
 }
 
 #[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// The LeRobot dataset folder to write (replaced when it is one already).
+    #[arg(long)]
+    pub lerobot: PathBuf,
+    /// The episode dataset to export (`storm collect`, `storm data import`).
+    #[arg(long)]
+    pub from: PathBuf,
+    /// Video codec of the camera streams.
+    #[arg(long, value_enum, default_value = "av1")]
+    pub codec: crate::data::lerobot::Codec,
+    /// Store frames exactly, as PNG `image` features, instead of video.
+    #[arg(long)]
+    pub lossless: bool,
+    #[command(flatten)]
+    pub python: super::PythonArgs,
+}
+
+#[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("source").required(true).args(["hdf5", "lerobot"])))]
 pub struct ImportArgs {
     /// A demonstration file with observations: LIBERO's (scripts/create_dataset.py) or
     /// robomimic's own (dataset_states_to_obs.py, image observations).
     #[arg(long)]
-    pub hdf5: PathBuf,
+    pub hdf5: Option<PathBuf>,
+    /// A LeRobot v3 dataset: a folder, or a hub id `org/name` in the local Hugging Face cache.
+    #[arg(long)]
+    pub lerobot: Option<PathBuf>,
     /// Episode dataset folder (created, or extended when its settings match).
     #[arg(long)]
     pub out: PathBuf,
@@ -93,14 +120,50 @@ pub fn run(args: Args, python_venv: Option<&std::path::Path>) -> Result<()> {
                 Ok(())
             }
         },
+        DataCommand::Import(ImportArgs {
+            lerobot: Some(spec),
+            out,
+            ..
+        }) => {
+            use crate::data::lerobot;
+            let root = lerobot::resolve(&spec)?;
+            let ffmpeg = ffmpeg_if(lerobot::read::needs_ffmpeg(&root), python_venv)?;
+            let r = lerobot::import(&root, &out, ffmpeg.as_ref())?;
+            println!(
+                "imported {} episodes ({} frames, cameras {}) from {} into {}",
+                r.episodes,
+                r.frames,
+                r.cameras.join(", "),
+                root.display(),
+                out.display()
+            );
+            Ok(())
+        }
+        DataCommand::Export(a) => {
+            let ffmpeg = ffmpeg_if(!a.lossless, python_venv)?;
+            let opts = crate::data::lerobot::ExportOptions {
+                codec: a.codec,
+                lossless: a.lossless,
+            };
+            let r = crate::data::lerobot::export(&a.from, &a.lerobot, &opts, ffmpeg.as_ref())?;
+            println!(
+                "exported {} episodes ({} frames, {} tasks) to {}",
+                r.episodes,
+                r.frames,
+                r.tasks,
+                a.lerobot.display()
+            );
+            Ok(())
+        }
         DataCommand::Import(a) => {
+            let hdf5 = a.hdf5.clone().expect("clap requires --hdf5 or --lerobot");
             // h5py does the reading, so the embedded Python starts first.
             crate::envs::python::start(python_venv)?;
             let opts = crate::envs::hdf5::ImportOptions {
                 task: a.task.clone(),
                 upright: !a.as_stored,
             };
-            let r = crate::envs::hdf5::import_robomimic(&a.hdf5, &a.out, &opts)?;
+            let r = crate::envs::hdf5::import_robomimic(&hdf5, &a.out, &opts)?;
             println!(
                 "imported {} episodes ({} frames) of `{}` (\"{}\") into {}",
                 r.episodes,
@@ -112,6 +175,18 @@ pub fn run(args: Args, python_venv: Option<&std::path::Path>) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// The FFmpeg binary when `needed`, looked up in the simulators' venv too.
+pub fn ffmpeg_if(
+    needed: bool,
+    python_venv: Option<&std::path::Path>,
+) -> Result<Option<crate::data::lerobot::Ffmpeg>> {
+    if !needed {
+        return Ok(None);
+    }
+    let venv = crate::envs::python::resolve_venv(python_venv).ok();
+    Ok(Some(crate::data::lerobot::Ffmpeg::locate(venv.as_deref())?))
 }
 
 fn mask_tensor(m: &Mask) -> Result<Tensor> {

@@ -226,6 +226,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Data(a) => {
             let venv = match &a.command {
                 data::DataCommand::Import(i) => i.python.python_venv.clone(),
+                data::DataCommand::Export(e) => e.python.python_venv.clone(),
                 data::DataCommand::Inspect(_) => None,
             };
             data::run(a, venv.as_deref())
@@ -357,6 +358,7 @@ impl Command {
             Command::EvalMasks(a) => (None, Some(&mut a.threads.threads), None, None),
             Command::Data(a) => match &mut a.command {
                 data::DataCommand::Import(i) => python(&mut i.python),
+                data::DataCommand::Export(e) => python(&mut e.python),
                 data::DataCommand::Inspect(_) => (None, None, None, None),
             },
             Command::Collect(a) => python(&mut a.python),

@@ -19,6 +19,7 @@ pub mod episodes;
 pub mod feature_cache;
 pub mod frames;
 pub mod image;
+pub mod lerobot;
 pub mod nouns_select;
 pub mod npy;
 pub mod rle;

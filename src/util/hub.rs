@@ -43,10 +43,23 @@ pub fn resolve_model(spec: &str) -> Result<PathBuf, ResolveError> {
 /// [`resolve_model`] against explicit cache roots (what the tests use).
 pub fn resolve_in(spec: &str, roots: &[PathBuf]) -> Result<PathBuf, ResolveError> {
     let direct = Path::new(spec);
-    let mut tried = vec![direct.to_path_buf()];
     if direct.exists() {
         return Ok(direct.to_path_buf());
     }
+    snapshot_in(spec, "models", roots).map_err(|mut tried| {
+        tried.insert(0, direct.to_path_buf());
+        ResolveError::NotFound {
+            spec: spec.to_string(),
+            tried,
+        }
+    })
+}
+
+/// The snapshot of hub id `spec` (`org/name`) of repository `kind` (`models`, `datasets`) in the
+/// first of `roots` that has it: `<root>/<kind>--org--name/snapshots/<commit in refs/main>/`. The
+/// error lists every path tried.
+pub fn snapshot_in(spec: &str, kind: &str, roots: &[PathBuf]) -> Result<PathBuf, Vec<PathBuf>> {
+    let mut tried = Vec::new();
     // A hub id has exactly one slash and no path-like pieces.
     let parts: Vec<&str> = spec.split('/').collect();
     if parts.len() == 2
@@ -54,7 +67,7 @@ pub fn resolve_in(spec: &str, roots: &[PathBuf]) -> Result<PathBuf, ResolveError
             .iter()
             .all(|p| !p.is_empty() && *p != "." && *p != "..")
     {
-        let repo = format!("models--{}--{}", parts[0], parts[1]);
+        let repo = format!("{kind}--{}--{}", parts[0], parts[1]);
         for root in roots {
             let base = root.join(&repo);
             let refs = base.join("refs/main");
@@ -82,10 +95,7 @@ pub fn resolve_in(spec: &str, roots: &[PathBuf]) -> Result<PathBuf, ResolveError
             }
         }
     }
-    Err(ResolveError::NotFound {
-        spec: spec.to_string(),
-        tried,
-    })
+    Err(tried)
 }
 
 /// The cache root a new snapshot goes into: the first of [`cache_roots`], the one
