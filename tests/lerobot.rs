@@ -193,7 +193,9 @@ fn import_and_open_store_give_the_episode_store_what_lerobot_holds() {
     copy_dir(&root, &snap);
     std::fs::create_dir_all(hub.join("datasets--storm--fixture/refs")).unwrap();
     std::fs::write(hub.join("datasets--storm--fixture/refs/main"), "abc").unwrap();
-    let found = storm::util::hub::snapshot_in("storm/fixture", "datasets", &[hub.clone()]).unwrap();
+    let found =
+        storm::util::hub::snapshot_in("storm/fixture", "datasets", std::slice::from_ref(&hub))
+            .unwrap();
     assert_eq!(found, snap);
     std::fs::remove_dir_all(&dir).unwrap();
 }
@@ -238,7 +240,8 @@ fn storm_dataset(root: &Path) -> Vec<(Vec<u8>, Vec<f32>, Vec<f32>)> {
             let rgb: Vec<u8> = (0..h * w * 3)
                 .map(|i| {
                     let (y, x, c) = (i / 3 / w, i / 3 % w, i % 3);
-                    ((x * 3 + y * 2 + t * 5 + c * 60 + e * 30) % 256) as u8
+                    // At most 126 + 47 + 22 + 40 + 20 = 255: no wrap-around edges.
+                    (x * 2 + y + t * 2 + c * 20 + e * 10) as u8
                 })
                 .collect();
             let proprio: Vec<f32> = (0..4)
@@ -372,8 +375,12 @@ fn storm_export_is_what_lerobot_loads() {
         if opts.lossless {
             assert_eq!(worst, 0, "{name}: PNG frames are exact");
         } else {
-            // crf 30 on smooth 48x64 content: a few levels on average.
-            assert!(mean < 6.0, "{name}: mean abs difference {mean}");
+            // crf 30 on smooth 48x64 content (measured: AV1 within 4, mean 0.54; H.264 within
+            // 10, mean 2.29).
+            assert!(
+                mean < 3.0 && worst <= 16,
+                "{name}: within {worst}, mean {mean}"
+            );
         }
         if let Some(v) = &venv {
             let want = lerobot_load(v, &out);

@@ -287,7 +287,9 @@ impl LerobotDataset {
             };
             let chunk = t.ints("data/chunk_index")?;
             let file = t.ints("data/file_index")?;
-            let mut videos: Vec<(String, Vec<i64>, Vec<i64>, Vec<f64>, Vec<f64>)> = Vec::new();
+            // Per video key: its chunk, file, from and to columns.
+            type VideoColumns = (String, Vec<i64>, Vec<i64>, Vec<f64>, Vec<f64>);
+            let mut videos: Vec<VideoColumns> = Vec::new();
             for k in &video_keys {
                 videos.push((
                     k.clone(),

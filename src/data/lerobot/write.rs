@@ -4,7 +4,7 @@
 //! columns (lerobot's loader drops them), and `meta/stats.json` over every frame.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use arrow_array::builder::{ListBuilder, StringBuilder};
@@ -17,6 +17,16 @@ use arrow_schema::{DataType, Field};
 use super::video::{Codec, Encoder, Ffmpeg};
 use super::{table, LerobotError, CODEBASE_VERSION};
 use crate::data::episodes::EpisodeStore;
+
+/// An episode's row of the episodes table: index, task, length, first frame's global index, and
+/// its video columns.
+type EpisodeRow = (
+    i64,
+    String,
+    usize,
+    usize,
+    serde_json::Map<String, serde_json::Value>,
+);
 
 /// How [`export`] stores frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -124,8 +134,8 @@ impl PixelHistogram {
 
     fn push(&mut self, rgb: &[u8], frames: usize) {
         for px in rgb.chunks_exact(3) {
-            for c in 0..3 {
-                self.counts[c][px[c] as usize] += 1;
+            for (counts, &v) in self.counts.iter_mut().zip(px) {
+                counts[v as usize] += 1;
             }
         }
         self.frames += frames;
@@ -310,7 +320,7 @@ fn write_dataset(
     let mut png: Vec<Vec<Vec<u8>>> = vec![Vec::new(); cams.len()];
     let mut hist: Vec<PixelHistogram> = cams.iter().map(|_| PixelHistogram::new()).collect();
     let mut tasks: Vec<String> = Vec::new();
-    let mut episodes = Vec::new();
+    let mut episodes: Vec<EpisodeRow> = Vec::new();
     let mut total = 0usize;
     for i in 0..store.len() {
         let path = store.path(i).expect("index in range");
@@ -539,16 +549,7 @@ fn write_dataset(
         tasks_b.values().append_value(task);
         tasks_b.append(true);
     }
-    let ints = |f: &dyn Fn(
-        &(
-            i64,
-            String,
-            usize,
-            usize,
-            serde_json::Map<String, serde_json::Value>,
-        ),
-    ) -> i64|
-     -> ArrayRef {
+    let ints = |f: &dyn Fn(&EpisodeRow) -> i64| -> ArrayRef {
         Arc::new(Int64Array::from(episodes.iter().map(f).collect::<Vec<_>>()))
     };
     let mut ecols: Vec<(String, ArrayRef)> = vec![
@@ -670,7 +671,7 @@ fn fps_value(fps: f64) -> serde_json::Value {
     }
 }
 
-fn write_json(path: &PathBuf, v: &serde_json::Value) -> Result<(), LerobotError> {
+fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), LerobotError> {
     let text = serde_json::to_string_pretty(v).expect("json");
     crate::util::fs::atomic_write(path, text.as_bytes()).map_err(io(path))
 }
