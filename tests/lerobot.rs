@@ -538,3 +538,39 @@ fn cli_imports_and_exports() {
     );
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// `storm collect --format lerobot`: MetaWorld's scripted expert (the simulators' venv,
+/// scripts/setup-python.sh) straight into a LeRobot dataset, equal to the storm episodes it was
+/// exported from.
+#[test]
+fn collect_writes_a_lerobot_dataset() {
+    let dir = tmp_dir("lerobot-collect");
+    let out = dir.join("reach");
+    let (ok, _, stderr) = storm(&[
+        "collect",
+        "--tasks",
+        "reach-v3",
+        "--size",
+        "64",
+        "--episodes",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+        "--format",
+        "lerobot",
+    ]);
+    assert!(ok, "{stderr}");
+    let store = EpisodeStore::open(&dir.join("reach.storm-episodes")).unwrap();
+    let ep = store.load(0).unwrap();
+    let eps = read_all(&out);
+    assert_eq!(eps.len(), 1);
+    assert_eq!(eps[0].action, flat::<f32>(ep.actions().unwrap()));
+    assert_eq!(eps[0].state, flat::<f32>(ep.proprio().unwrap()));
+    assert_eq!(eps[0].task[0], ep.meta.instruction);
+    assert_eq!(eps[0].cameras[0].key, "observation.images.corner4");
+    assert_eq!(
+        eps[0].cameras[0].rgb.len(),
+        flat::<u8>(ep.images("corner4").unwrap()).len()
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -42,7 +42,7 @@ pub struct ExportArgs {
     pub from: PathBuf,
     /// Video codec of the camera streams.
     #[arg(long, value_enum, default_value = "av1")]
-    pub codec: crate::data::lerobot::Codec,
+    pub codec: CodecArg,
     /// Store frames exactly, as PNG `image` features, instead of video.
     #[arg(long)]
     pub lossless: bool,
@@ -73,6 +73,15 @@ pub struct ImportArgs {
     pub as_stored: bool,
     #[command(flatten)]
     pub python: super::PythonArgs,
+}
+
+/// Video codecs of `storm data export --lerobot`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum CodecArg {
+    /// AV1 through SVT-AV1, lerobot's default (crf 30, preset 12, GOP 2).
+    Av1,
+    /// H.264 through x264 (crf 30, GOP 2), which every player reads.
+    H264,
 }
 
 /// Dataset formats `storm data` understands; new formats add a variant here and an arm in `run`.
@@ -142,7 +151,10 @@ pub fn run(args: Args, python_venv: Option<&std::path::Path>) -> Result<()> {
         DataCommand::Export(a) => {
             let ffmpeg = ffmpeg_if(!a.lossless, python_venv)?;
             let opts = crate::data::lerobot::ExportOptions {
-                codec: a.codec,
+                codec: match a.codec {
+                    CodecArg::Av1 => crate::data::lerobot::Codec::Av1,
+                    CodecArg::H264 => crate::data::lerobot::Codec::H264,
+                },
                 lossless: a.lossless,
             };
             let r = crate::data::lerobot::export(&a.from, &a.lerobot, &opts, ffmpeg.as_ref())?;

@@ -276,7 +276,7 @@ pub fn nearest(times: &[f64], query: f64, tolerance: f64) -> Result<usize, f32> 
 }
 
 /// A video codec for writing.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Codec {
     /// AV1 through SVT-AV1, lerobot's default (`libsvtav1`, crf 30, preset 12, GOP 2).
     Av1,
