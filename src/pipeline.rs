@@ -39,6 +39,8 @@ pub enum Error {
     #[error(transparent)]
     Cache(#[from] crate::data::feature_cache::CacheError),
     #[error(transparent)]
+    Lerobot(#[from] crate::data::lerobot::LerobotError),
+    #[error(transparent)]
     Image(#[from] crate::data::image::ImageError),
     #[error(transparent)]
     Tensor(#[from] candle_core::Error),

@@ -7,7 +7,6 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 
 use super::{err, Error, PolicyTrainConfig, Result};
-use crate::data::episodes::EpisodeStore;
 use crate::data::feature_cache::FeatureCache;
 use crate::data::image::RgbImage;
 use crate::data::windows::{WindowIndex, WindowSpec};
@@ -112,7 +111,9 @@ pub fn load_demos(
 ) -> Result<Demos> {
     // The frame cache is always f32 (its key names no precision), as stage 1's is.
     let _f32 = crate::nn::precision::Autocast::new(crate::nn::Precision::F32);
-    let store = EpisodeStore::open(root)?;
+    // A storm episode folder as it is; a LeRobot v3 dataset (folder or hub id) converted once
+    // into the cache.
+    let store = crate::data::lerobot::open_store(root, cache_root)?;
     if store.is_empty() {
         return Err(err(format!(
             "{}: no episodes (collect some with `storm collect`)",
@@ -141,8 +142,8 @@ pub fn load_demos(
     let keep_frames = vk.trains_backbone();
     let mut frames = Vec::new();
     let mut action_dim = None;
-    for (i, entry) in store.entries.iter().enumerate() {
-        let path = root.join(&entry.file);
+    for i in 0..store.entries.len() {
+        let path = store.path(i).unwrap_or_else(|| root.to_path_buf());
         let ep = store.load(i)?;
         let acts: Vec<Vec<f32>> = tensor_rows(ep.actions()?, &path, "action")?;
         let props: Vec<Vec<f32>> = tensor_rows(ep.proprio()?, &path, "observation.state")?;
