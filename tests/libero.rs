@@ -464,3 +464,95 @@ fn instance_masks_on_libero_frames_are_recorded_and_scored() {
     assert_eq!(j["counts"]["conditioned_slots"], 6, "{j}");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The shift grammar on LIBERO (tests/shifts.rs has MetaWorld's side): the original names
+/// draw the parameters recorded before the grammar, every kind repeats by seed, the visual
+/// kinds leave the state trajectory of a fixed action sequence unchanged while the robot's
+/// joint perturbation does not, meshes stand in view, and layout is refused.
+#[test]
+fn shift_kinds_are_seeded_and_visual_ones_leave_the_physics_alone() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let Some(venv) = venv() else { return };
+    python::start(Some(&venv)).expect("LIBERO venv starts");
+    let mut cfg = LiberoConfig::new("libero_90", "0", 64);
+    cfg.render.cameras = vec!["agentview".into()];
+    cfg.settle_steps = 0;
+    cfg.horizon = 6;
+    let mut env = Libero::new(&cfg).unwrap();
+    let at = |seed: u64, shift: &str| EpisodeSpec {
+        seed,
+        shift: shift.parse().unwrap(),
+    };
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/shifts/libero-legacy-params.json");
+    let recorded: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    for (key, want) in &recorded {
+        let shift = key.rsplit('/').next().unwrap();
+        env.reset(&at(4, shift)).unwrap();
+        assert_eq!(env.episode_params(), want, "{key}");
+    }
+    let actions: Vec<[f32; 7]> = (0..5)
+        .map(|t| {
+            let t = t as f32;
+            [
+                (t * 0.7).sin(),
+                (t * 0.3).cos(),
+                -0.4,
+                0.0,
+                0.1,
+                0.0,
+                (t * 0.9).sin(),
+            ]
+        })
+        .collect();
+    let run = |env: &mut Libero, shift: &str| {
+        let first = env.reset(&at(4, shift)).unwrap();
+        let params = env.episode_params().clone();
+        let mut states = vec![first.frame.sim_state.clone()];
+        for a in &actions {
+            states.push(env.step(a).unwrap().observation.frame.sim_state);
+        }
+        (states, first.frame.images[0].rgb.clone(), params)
+    };
+    let (id, id_rgb, _) = run(&mut env, "none");
+    for s in [
+        "camera:pose=5",
+        "noise:gaussian=3",
+        "noise:jpeg=3",
+        "lighting:dark=3",
+        "objects:medium",
+    ] {
+        let (states, rgb, params) = run(&mut env, s);
+        for (t, (a, b)) in states.iter().zip(&id).enumerate() {
+            assert_eq!(a, b, "{s}: the state differs from ID at step {t}");
+        }
+        assert!(rgb != id_rgb, "{s}: the frame is the ID one");
+        let (_, again, params_again) = run(&mut env, s);
+        assert!(again == rgb, "{s}: same seed, other frame");
+        assert_eq!(params, params_again, "{s}");
+        if s.starts_with("objects") {
+            // Each mesh is drawn in the agentview frame (segmentation render).
+            let placed = params["objects"].as_array().unwrap().len();
+            env.reset(&at(4, s)).unwrap();
+            let ids: Vec<u8> = env
+                .mask_entities()
+                .unwrap()
+                .into_iter()
+                .filter(|m| m.name == "distractor")
+                .map(|m| m.id)
+                .collect();
+            let mask = &env.masks().unwrap()[0];
+            let shown = ids
+                .iter()
+                .filter(|&&i| mask.iter().filter(|&&p| p == i).count() >= 2)
+                .count();
+            assert_eq!(shown, placed, "{s}: {shown} of {placed} meshes in view");
+        }
+    }
+    let (states, _, _) = run(&mut env, "robot:joints=2");
+    assert_ne!(states[0], id[0], "the joint perturbation moved nothing");
+    let err = env.reset(&at(4, "layout:range=2")).unwrap_err().to_string();
+    assert!(err.contains("layout"), "{err}");
+    env.close();
+}

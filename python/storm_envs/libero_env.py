@@ -115,28 +115,33 @@ SUPPORT_MATERIALS = SCENERY_MATERIALS["table"] + SCENERY_MATERIALS["floor"]
 _ROBOT_PREFIXES = ("robot0_", "gripper0_", "mount0_")
 
 
-def add_distractor_pool(task_model):
+def add_distractor_pool(task_model, objects=False):
     """Append the hidden, render-only distractor bodies to robosuite's task model before it is
     compiled (no joints, contype = conaffinity = 0, alpha 0: physics and the ID frames are
-    unchanged; MetaWorld's pool, shifts.py, is the same). Group 1: robosuite renders visual
-    geoms (group 1) and hides collision geoms (group 0)."""
+    unchanged; MetaWorld's pool, shifts.py, is the same): the primitive pool, and with
+    `objects` LIBERO's mesh pool (shifts.OBJECT_POOL). Group 1: robosuite renders visual geoms
+    (group 1) and hides collision geoms (group 0)."""
     import xml.etree.ElementTree as ET
 
     for i in range(_shifts.DISTRACTOR_POOL):
         body = ET.SubElement(task_model.worldbody, "body", name=f"storm_distractor_{i}", pos="0 0 -2")
         ET.SubElement(body, "geom", name=f"storm_distractor_{i}", type="box", size="0.03 0.03 0.03",
                       rgba="0 0 0 0", contype="0", conaffinity="0", group="1")
+    if objects:
+        assets, bodies = _shifts.object_pool_mjcf()
+        for a in assets:
+            task_model.asset.append(a)
+        for b in bodies:
+            task_model.worldbody.append(b)
 
 
-def place_libero_distractors(env, level, rng, camera):
-    """Distractor shift on a LIBERO scene whose init state is set: the pool's objects stand on
-    the table (the floor in floor scenes), found by casting a ray down at each candidate, within
-    15 cm of the task objects' bounding box, clear of every object, fixture and robot geom, and
-    inside `camera`'s view."""
+def place_libero_distractors(env, kind, count, rng, camera):
+    """Distractor shift (`kind` distractors: primitives, objects: meshes) on a LIBERO scene whose
+    init state is set: `count` of the pool's objects stand on the table (the floor in floor
+    scenes), found by casting a ray down at each candidate, within 15 cm of the task objects'
+    bounding box, clear of every object, fixture and robot geom, and inside `camera`'s view."""
     import mujoco
 
-    if level not in _shifts.DISTRACTOR_COUNTS:
-        raise ValueError(f"unknown distractor level {level!r}: expected easy, medium, hard")
     sim = env.sim
     mdl, data = sim.model._model, sim.data._data
     mujoco.mj_forward(mdl, data)
@@ -180,9 +185,12 @@ def place_libero_distractors(env, level, rng, camera):
         return 3.0 - dist if dist >= 0 and int(mdl.geom_bodyid[hit[0]]) in support else None
 
     cam = mujoco.mj_name2id(mdl, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-    return _shifts.place_distractors(mdl, data, _shifts.DISTRACTOR_COUNTS[level], rng, pool_geoms,
-                                     pool_bodies, keep_out, ((lo[0], hi[0]), (lo[1], hi[1])), surface,
-                                     [(cam, 1.0)])
+    if kind == "objects":
+        looks = _shifts.ObjectPool(mdl, data).looks(count, rng)
+    else:
+        looks = _shifts.primitive_looks(pool_geoms, pool_bodies, rng)
+    return _shifts.place_distractors(mdl, data, count, rng, looks, keep_out,
+                                     ((lo[0], hi[0]), (lo[1], hi[1])), surface, [(cam, 1.0)])
 
 
 def _ensure_config():
@@ -340,6 +348,8 @@ class LiberoEnv:
         self.init_index = -1
         self.shift_params = {}
         self._pool = False
+        self._want_objects = False
+        self.noise = _shifts.Noise()
 
     def info(self):
         return {
@@ -359,24 +369,29 @@ class LiberoEnv:
         }
 
     def _observe(self, obs):
-        images = [obs[c + "_image"] for c in self.cameras]
+        images = self.noise([obs[c + "_image"] for c in self.cameras])
         proprio = np.concatenate([obs["robot0_eef_pos"], self._quat2axisangle(obs["robot0_eef_quat"]),
                                   obs["robot0_gripper_qpos"]]).astype(np.float64)
         state = np.concatenate([np.asarray(obs[k], dtype=np.float64).ravel() for k in STATE_KEYS])
         sim = np.asarray(self.env.get_sim_state(), dtype=np.float64)
         return images, proprio, state, sim
 
-    def reset(self, seed, shift_kind="none", shift_level=""):
-        if shift_kind not in ("none", "lighting", "texture", "distractors"):
-            raise ValueError(f"unknown shift kind {shift_kind!r}: expected none, lighting, texture, distractors")
-        if shift_kind == "distractors" and not self._pool:
-            # From now on every model this env compiles carries the hidden pool.
+    def reset(self, seed, shifts=()):
+        comps = _shifts.parse_components(shifts)
+        kinds = [k for k, _, _ in comps]
+        if "layout" in kinds:
+            raise ValueError("layout shifts need a range the env draws from; LIBERO plays fixed init states")
+        # The meshes cost ~10 s per model load, so only the resets that show them load them.
+        self._want_objects = "objects" in kinds
+        if ("distractors" in kinds or self._want_objects) and not self._pool:
+            # From now on every model this env compiles carries the hidden primitive pool (and,
+            # for the resets of an objects shift, the mesh pool).
             task_env = self.env.env
             original = task_env._load_model
 
             def load_model_with_pool():
                 original()
-                add_distractor_pool(task_env.model)
+                add_distractor_pool(task_env.model, objects=self._want_objects)
 
             task_env._load_model = load_model_with_pool
             self._pool = True
@@ -391,22 +406,49 @@ class LiberoEnv:
         self.env.reset()
         # Every reset reloads the model, so the in-distribution scene needs no restoring and a
         # shift is applied to the fresh model (render-only fields: physics is untouched).
-        rng = _shifts.shift_rng(seed)
-        params = {}
-        if shift_kind == "lighting":
-            params = _shifts.apply_lighting(self.env.env.sim.model._model, shift_level, rng)
-        elif shift_kind == "texture":
-            params = retexture(self.env.env.sim, rng)
+        import mujoco
+
+        sim = self.env.env.sim
+        model = sim.model._model
+        named = []
+        for kind, variant, severity in comps:
+            rng = _shifts.shift_rng(seed, kind)
+            name = _shifts.component_name(kind, variant, severity)
+            if kind == "lighting":
+                named.append((name, _shifts.apply_lighting(model, variant, rng, severity)))
+            elif kind == "texture":
+                named.append((name, retexture(sim, rng)))
+            elif kind == "camera":
+                ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras or ["agentview"]]
+                named.append((name, _shifts.perturb_cameras(model, ids, severity, rng)))
         self.init_index = int(seed) % self.init_states.shape[0]
         obs = self.env.set_init_state(self.init_states[self.init_index])
-        if shift_kind == "distractors":
-            # Placed once the init state has put the objects where they start.
-            params = place_libero_distractors(self.env.env, shift_level, rng, "agentview")
-            obs = self.env.regenerate_obs_from_state(self.init_states[self.init_index])
+        for kind, variant, severity in comps:
+            rng = _shifts.shift_rng(seed, kind)
+            name = _shifts.component_name(kind, variant, severity)
+            if kind == "robot":
+                robot = self.env.env.robots[0]
+                p = _shifts.perturb_joints(model, sim.data._data, np.asarray(robot._ref_joint_pos_indexes), severity, rng)
+                sim.forward()
+                named.append((name, p))
+            elif kind in ("distractors", "objects"):
+                # Placed once the init state has put the objects where they start.
+                count = _shifts.distractor_count(variant, severity)
+                named.append((name, place_libero_distractors(self.env.env, kind, count, rng, "agentview")))
+            elif kind == "language":
+                named.append((name, {"paraphrase": severity}))
+        noise = [(v, s_) for k, v, s_ in comps if k == "noise"]
+        self.noise = _shifts.Noise(_shifts.FrameNoise(noise[0][0], noise[0][1], seed) if noise else None)
+        if noise:
+            named.append((_shifts.component_name("noise", *noise[0]), self.noise.noise.params()))
+        if any(k in kinds for k in ("robot", "distractors", "objects", "camera")):
+            obs = self.env.regenerate_obs_from_state(self.env.get_sim_state())
+        order = {_shifts.component_name(*c): i for i, c in enumerate(comps)}
+        named.sort(key=lambda kv: order[kv[0]])
         zero = np.zeros(ACTION_DIM)
         for _ in range(self.settle_steps):
             obs, _r, _d, _i = self.env.step(zero)
-        self.shift_params = {"init_state": self.init_index, **params}
+        self.shift_params = {"init_state": self.init_index, **(_shifts.combine(named) if named else {})}
         return self._observe(obs)
 
     def step(self, action):
@@ -440,6 +482,8 @@ class LiberoEnv:
             for b in range(1, model.nbody):
                 if model.body_parentid[b] == 0:
                     n = model.body(b).name
+                    if n.startswith("storm_distractor_"):
+                        continue  # entity_table names storm's own bodies "distractor"
                     # akita_black_bowl_1_main -> "akita black bowl": the object's noun phrase.
                     stem = n[: -len("_main")] if n.endswith("_main") else n
                     parts = stem.split("_")

@@ -70,8 +70,10 @@ class MetaWorldEnv:
         self.action_dim = int(self.env.action_space.shape[0])
         self.last_obs = None
         self.shift_params = {}
+        self.noise = _shifts.Noise()
 
     def _make_renderer(self):
+        self._entities = None  # a replaced model has other bodies
         if self.renderer is not None:
             self.renderer.close()
         if self.cameras:
@@ -92,28 +94,89 @@ class MetaWorldEnv:
 
     def _observe(self, obs):
         d = self.env.data
-        images = [self.renderer.render(d, c) for c in self.camera_ids] if self.renderer else []
+        images = self.noise([self.renderer.render(d, c) for c in self.camera_ids]) if self.renderer else []
         sim = np.concatenate([d.qpos, d.qvel, d.mocap_pos.ravel(), d.mocap_quat.ravel()])
         state = np.ascontiguousarray(obs, dtype=np.float64)
         return images, state[:PROPRIO_DIM].copy(), state, sim
 
-    def reset(self, seed, shift_kind="none", shift_level=""):
-        if shift_kind == "texture" and self.scene.ensure_textures():
+    def reset(self, seed, shifts=()):
+        comps = _shifts.parse_components(shifts)
+        kinds = [k for k, _, _ in comps]
+        replaced = "texture" in kinds and self.scene.ensure_textures()
+        replaced |= "objects" in kinds and self.scene.ensure_objects()
+        if replaced:
             self._make_renderer()  # the model was replaced; its GL context must follow
-        self.env.seed(int(seed))
-        self.env.reset()
+        env = self.env
+        env.seed(int(seed))
+        named = []
+        layout = [c for c in comps if c[0] == "layout"]
+        if layout:
+            named.append((_shifts.component_name(*layout[0]), self._reset_beyond_range(seed, layout[0][2])))
+        else:
+            env.reset()
+        robot = [c for c in comps if c[0] == "robot"]
+        if robot:
+            named.append((_shifts.component_name(*robot[0]), self._perturb_arm(seed, robot[0][2])))
         # apply() ends with mj_forward. That matters beyond the shift: several MetaWorld tasks
         # move bodies in reset_model (drawer, door, button box, ...) without a forward pass, so
         # the observation reset() returns and a frame rendered from it show the previous layout.
         # The observation is recomputed from the forwarded state (frame stack = current, as
         # MetaWorld's reset does) so the first image, state and expert input agree.
-        self.shift_params = self.scene.apply(shift_kind, shift_level, _shifts.shift_rng(seed),
-                                             [(c, self.width / self.height) for c in self.camera_ids])
-        env = self.env
+        named += self.scene.apply(comps, seed, [(c, self.width / self.height) for c in self.camera_ids])
+        noise = [(v, s_) for k, v, s_ in comps if k == "noise"]
+        self.noise = _shifts.Noise(_shifts.FrameNoise(noise[0][0], noise[0][1], seed) if noise else None)
+        if noise:
+            named.append((_shifts.component_name("noise", *noise[0]), self.noise.noise.params()))
+        named += [(_shifts.component_name(*c), {"paraphrase": c[2]}) for c in comps if c[0] == "language"]
+        order = {_shifts.component_name(*c): i for i, c in enumerate(comps)}
+        named.sort(key=lambda kv: order[kv[0]])
+        self.shift_params = _shifts.combine(named) if named else {}
         env._prev_obs = env._get_curr_obs_combined_no_goal().copy()
         obs = env._get_obs()
         self.last_obs = obs
         return self._observe(obs)
+
+    def _reset_beyond_range(self, seed, severity):
+        """reset() with the task's reset vector drawn beyond its training range: from the range
+        widened by 25 severity % about its centre, rejecting draws inside the original range
+        (reset_model may draw several times, e.g. until goal and object are apart)."""
+        env = self.env
+        space = env._random_reset_space
+        lo, hi = np.asarray(space.low, dtype=np.float64), np.asarray(space.high, dtype=np.float64)
+        centre, half = (lo + hi) / 2, (hi - lo) / 2
+        widen = 1.0 + 0.25 * severity
+        rng = _shifts.shift_rng(seed, "layout")
+        drawn = []
+
+        def draw():
+            for _ in range(1000):
+                v = rng.uniform(centre - widen * half, centre + widen * half)
+                if np.any((v < lo) | (v > hi)):
+                    break
+            drawn.append(v)
+            env._last_rand_vec = v
+            return v
+
+        env._get_state_rand_vec = draw
+        try:
+            env.reset()
+        finally:
+            del env._get_state_rand_vec
+        return {"widen": widen, "rand_vec": drawn[-1].tolist(), "draws": len(drawn)}
+
+    def _perturb_arm(self, seed, severity):
+        """Arm joints perturbed after reset; the mocap target is moved onto the hand so the weld
+        holds the perturbed pose instead of pulling the arm back."""
+        env, m, d = self.env, self.env.model, self.env.data
+        adr = [m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, f"right_j{i}")] for i in range(7)]
+        params = _shifts.perturb_joints(m, d, np.asarray(adr), severity, _shifts.shift_rng(seed, "robot"))
+        mujoco.mj_forward(m, d)
+        hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand")
+        d.mocap_pos[0] = d.xpos[hand]
+        d.mocap_quat[0] = d.xquat[hand]
+        mujoco.mj_forward(m, d)
+        env.init_tcp = env.tcp_center
+        return params
 
     def step(self, action):
         obs, reward, _terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))

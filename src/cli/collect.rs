@@ -41,7 +41,8 @@ pub struct Args {
     /// Dataset folder (created, or extended when it exists with the same settings).
     #[arg(long)]
     pub out: PathBuf,
-    /// Visual shift: none, lighting:dark|bright|coloured|side, texture, distractors:easy|medium|hard.
+    /// Shift setting: none, lighting:dark, texture, distractors:medium, ... or components joined
+    /// by `+`, e.g. camera:pose=2+noise:gaussian=1 (docs/shifts.md).
     #[arg(long, default_value = "none")]
     pub shift: Shift,
     /// Comma-separated camera names (MetaWorld: topview, corner, corner2, corner3, corner4,

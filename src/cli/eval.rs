@@ -32,7 +32,7 @@ pub struct Args {
     #[arg(long)]
     pub env: Option<String>,
     /// A suite of configs/suites (metaworld10, libero90, libero-spatial, libero-object,
-    /// libero-goal, libero-10, cpu-smoke) or a suite TOML file.
+    /// libero-goal, libero-10, cpu-smoke, metaworld-robustness) or a suite TOML file.
     #[arg(long, conflicts_with = "tasks")]
     pub suite: Option<String>,
     /// Tasks instead of a suite (MetaWorld names; LIBERO names or indices, with --libero-suite).
@@ -44,8 +44,8 @@ pub struct Args {
     /// Episodes per task and shift (default: the suite's; else 50, the paper's).
     #[arg(long)]
     pub episodes: Option<usize>,
-    /// Settings: none (ID) and visual shifts, e.g. none,distractors:medium,lighting:dark,texture
-    /// (default: the suite's; else none).
+    /// Settings: none (ID) and shifts, e.g. none,distractors:medium,lighting:dark,texture or
+    /// camera:pose=2+noise:gaussian=1 (docs/shifts.md; default: the suite's; else none).
     #[arg(long, value_delimiter = ',')]
     pub shifts: Option<Vec<Shift>>,
     /// Evaluation folder: eval.json, episodes.jsonl, results.json, results.md, videos/. A rerun

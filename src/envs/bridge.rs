@@ -2,7 +2,8 @@
 //! (`metaworld_env.MetaWorldEnv`, `libero_env.LiberoEnv`):
 //!
 //! - `info()` → dict with at least `orientations` (one per camera) and `action_dim`;
-//! - `reset(seed, shift_kind, shift_level)` → `(images, proprio, state, sim_state)`;
+//! - `reset(seed, shifts)` → `(images, proprio, state, sim_state)`, `shifts` a list of
+//!   `(kind, variant, severity or None)` components ([`super::shifts::Component::python_args`]);
 //! - `step(action)` → `(images, proprio, state, sim_state, reward, success_now, truncated)`;
 //! - attribute `shift_params` (JSON-able: what the reset drew), `close()`.
 //!
@@ -75,6 +76,10 @@ pub(crate) struct PyEnv {
     cameras: Vec<String>,
     orientations: Vec<Orientation>,
     instruction: Arc<str>,
+    /// The task's fixed paraphrases (`language:paraphrase=K` plays the K-th).
+    paraphrases: Vec<Arc<str>>,
+    /// The instruction of the current episode: `instruction`, or a paraphrase of it.
+    current: Arc<str>,
     action_dim: usize,
     horizon: usize,
     info: serde_json::Value,
@@ -139,7 +144,9 @@ impl PyEnv {
             task: task.to_string(),
             cameras: cameras.to_vec(),
             orientations,
+            current: instruction.clone(),
             instruction,
+            paraphrases: Vec::new(),
             action_dim,
             horizon,
             info,
@@ -159,8 +166,13 @@ impl PyEnv {
     pub fn orientations(&self) -> &[Orientation] {
         &self.orientations
     }
+    /// The current episode's instruction (a paraphrase under a `language` shift).
     pub fn instruction(&self) -> &str {
-        &self.instruction
+        &self.current
+    }
+    /// The task's paraphrases, in the order `language:paraphrase=K` numbers them from 1.
+    pub fn set_paraphrases(&mut self, paraphrases: Vec<String>) {
+        self.paraphrases = paraphrases.into_iter().map(Arc::from).collect();
     }
     pub fn action_dim(&self) -> usize {
         self.action_dim
@@ -281,20 +293,39 @@ impl PyEnv {
     fn observation(&self, frame: Frame) -> Observation {
         Observation {
             frame,
-            instruction: self.instruction.clone(),
+            instruction: self.current.clone(),
         }
     }
 
     pub fn reset(&mut self, spec: &EpisodeSpec) -> Result<Observation, EnvError> {
-        let (kind, level) = spec.shift.parts();
+        let components: Vec<_> = spec
+            .shift
+            .components()
+            .iter()
+            .map(|c| c.python_args())
+            .collect();
         let what = format!("reset(seed={}, shift={})", spec.seed, spec.shift);
         // A reset that fails leaves no episode to step in.
         self.in_episode = false;
+        let current = match spec.shift.paraphrase() {
+            None => self.instruction.clone(),
+            Some(k) => self
+                .paraphrases
+                .get(k - 1)
+                .cloned()
+                .ok_or_else(|| EnvError::Usage {
+                    task: self.task.clone(),
+                    message: format!(
+                        "{what}: the task has {} paraphrases (configs/instructions), not {k}",
+                        self.paraphrases.len()
+                    ),
+                })?,
+        };
         let (frame, params) = with_gil(|py| {
             let task = Some(self.task.as_str());
             let env = self.obj.bind(py);
             let r = env
-                .call_method1("reset", (spec.seed, kind, level))
+                .call_method1("reset", (spec.seed, components))
                 .map_err(|e| py_error(py, e, &what, task))?;
             let t = r
                 .cast::<PyTuple>()
@@ -307,6 +338,7 @@ impl PyEnv {
             Ok::<_, EnvError>((frame, params))
         })?;
         self.shift_params = params;
+        self.current = current;
         self.steps = 0;
         self.success = false;
         self.in_episode = true;

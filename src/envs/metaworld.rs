@@ -31,6 +31,24 @@ pub const FPS: f32 = 80.0;
 pub const PROPRIO_DIM: usize = 4;
 
 const INSTRUCTIONS_TOML: &str = include_str!("../../configs/instructions/metaworld.toml");
+const PARAPHRASES_TOML: &str =
+    include_str!("../../configs/instructions/metaworld-paraphrases.toml");
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ParaphraseTable {
+    paraphrases: BTreeMap<String, Vec<String>>,
+}
+
+/// Task name → its fixed paraphrases (the `language:paraphrase=K` shift plays the K-th).
+pub fn paraphrases() -> &'static BTreeMap<String, Vec<String>> {
+    static TABLE: OnceLock<BTreeMap<String, Vec<String>>> = OnceLock::new();
+    TABLE.get_or_init(|| {
+        toml::from_str::<ParaphraseTable>(PARAPHRASES_TOML)
+            .expect("configs/instructions/metaworld-paraphrases.toml parses (checked by unit test)")
+            .paraphrases
+    })
+}
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -125,7 +143,8 @@ impl MetaWorld {
                 .and_then(|p| p.get_type().qualname())
                 .map(|n| format!("metaworld.policies.{n}"))
                 .map_err(|e| err(e, "reading the expert's name"))?;
-            let env = PyEnv::new(py, obj, task, &r.cameras, instruction, cfg.horizon)?;
+            let mut env = PyEnv::new(py, obj, task, &r.cameras, instruction, cfg.horizon)?;
+            env.set_paraphrases(paraphrases().get(task).cloned().unwrap_or_default());
             Ok(Self {
                 env,
                 cfg: cfg.clone(),
@@ -218,5 +237,13 @@ mod tests {
         assert_eq!(t.len(), 50);
         assert!(t.keys().all(|k| k.ends_with("-v3")));
         assert!(super::instruction("pick-place-v9").is_err());
+        let p = super::paraphrases();
+        assert!(
+            t.keys().eq(p.keys()),
+            "every task has paraphrases, no others"
+        );
+        assert!(p
+            .values()
+            .all(|v| v.len() == 3 && v.iter().all(|s| !s.is_empty())));
     }
 }

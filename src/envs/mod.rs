@@ -9,7 +9,7 @@
 //! |---|---|
 //! | [`python`] | interpreter start-up (venv, `MUJOCO_GL` first), embedded modules, PyErr → [`EnvError`] |
 //! | [`render`] | [`RenderConfig`] (camera, size, shadow/MSAA recipe), the orientation copy |
-//! | [`shifts`] | [`Shift`]: lighting / texture / distractors levels, parsed and recorded |
+//! | [`shifts`] | [`Shift`]: the shift grammar (kinds, severities, `+`), parsed and recorded |
 //! | [`bridge`] | the reset/step protocol of every Python env, read into [`Frame`]s; horizon, latched success |
 //! | [`metaworld`] | the MetaWorld v3 [`Env`] with real seeding, latched success, scripted expert |
 //! | [`libero`] | the LIBERO [`Env`] (5 suites, official init states, both cameras, `check_success`) |

@@ -12,6 +12,7 @@
 //! - [`stats`]: Wilson 95% intervals.
 //! - [`results`]: per-(task, shift) rates, ID / OOD means, `results.json` / `.md`, the merged
 //!   tables of `storm report`.
+//! - [`severity`]: the robustness table's grouping of settings into per-kind severity curves.
 //!
 //! **Object discovery (paper §IV-A, Table I):**
 //! FG-ARI, mBO^i, mBO^c, plus CorLoc and CTRL-O's binding hits, computed exactly as the
@@ -41,6 +42,7 @@ pub mod records;
 pub mod report;
 pub mod results;
 pub mod rollout;
+pub mod severity;
 pub mod sim;
 pub mod stats;
 pub mod suite;

@@ -39,6 +39,10 @@ pub const BUILTIN: &[(&str, &str)] = &[
         "cpu-smoke",
         include_str!("../../configs/suites/cpu-smoke.toml"),
     ),
+    (
+        "metaworld-robustness",
+        include_str!("../../configs/suites/metaworld-robustness.toml"),
+    ),
 ];
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
