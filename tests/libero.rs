@@ -465,10 +465,10 @@ fn instance_masks_on_libero_frames_are_recorded_and_scored() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The shift grammar on LIBERO (tests/shifts.rs has MetaWorld's side): the original names
-/// draw the parameters recorded before the grammar, every kind repeats by seed, the visual
-/// kinds leave the state trajectory of a fixed action sequence unchanged while the robot's
-/// joint perturbation does not, meshes stand in view, and layout is refused.
+/// The shift grammar on LIBERO (tests/shifts.rs has MetaWorld's side, with every kind): the
+/// original names draw the parameters recorded before the grammar, visual kinds leave the state
+/// trajectory of a fixed action sequence unchanged while the robot's joint perturbation does
+/// not, meshes repeat by seed and stand in view, and layout is refused.
 #[test]
 fn shift_kinds_are_seeded_and_visual_ones_leave_the_physics_alone() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -516,25 +516,22 @@ fn shift_kinds_are_seeded_and_visual_ones_leave_the_physics_alone() {
         (states, first.frame.images[0].rgb.clone(), params)
     };
     let (id, id_rgb, _) = run(&mut env, "none");
-    for s in [
-        "camera:pose=5",
-        "noise:gaussian=3",
-        "noise:jpeg=3",
-        "lighting:dark=3",
-        "objects:medium",
-    ] {
+    // Few settings: a LIBERO reset reloads the model (seconds; the meshes add ~10 s).
+    for s in ["camera:pose=5", "noise:jpeg=3", "objects:medium"] {
         let (states, rgb, params) = run(&mut env, s);
         for (t, (a, b)) in states.iter().zip(&id).enumerate() {
             assert_eq!(a, b, "{s}: the state differs from ID at step {t}");
         }
         assert!(rgb != id_rgb, "{s}: the frame is the ID one");
-        let (_, again, params_again) = run(&mut env, s);
-        assert!(again == rgb, "{s}: same seed, other frame");
-        assert_eq!(params, params_again, "{s}");
         if s.starts_with("objects") {
-            // Each mesh is drawn in the agentview frame (segmentation render).
+            // Same seed, same scene; each mesh is drawn in the agentview frame (segmentation).
+            let again = env.reset(&at(4, s)).unwrap();
+            assert!(
+                again.frame.images[0].rgb == rgb,
+                "{s}: same seed, other frame"
+            );
+            assert_eq!(env.episode_params(), &params, "{s}");
             let placed = params["objects"].as_array().unwrap().len();
-            env.reset(&at(4, s)).unwrap();
             let ids: Vec<u8> = env
                 .mask_entities()
                 .unwrap()

@@ -75,11 +75,12 @@ pub(crate) struct PyEnv {
     task: String,
     cameras: Vec<String>,
     orientations: Vec<Orientation>,
+    /// The instruction of the current episode: `task_instruction`, or a paraphrase of it.
     instruction: Arc<str>,
+    /// The task's own instruction.
+    task_instruction: Arc<str>,
     /// The task's fixed paraphrases (`language:paraphrase=K` plays the K-th).
     paraphrases: Vec<Arc<str>>,
-    /// The instruction of the current episode: `instruction`, or a paraphrase of it.
-    current: Arc<str>,
     action_dim: usize,
     horizon: usize,
     info: serde_json::Value,
@@ -144,7 +145,7 @@ impl PyEnv {
             task: task.to_string(),
             cameras: cameras.to_vec(),
             orientations,
-            current: instruction.clone(),
+            task_instruction: instruction.clone(),
             instruction,
             paraphrases: Vec::new(),
             action_dim,
@@ -168,7 +169,7 @@ impl PyEnv {
     }
     /// The current episode's instruction (a paraphrase under a `language` shift).
     pub fn instruction(&self) -> &str {
-        &self.current
+        &self.instruction
     }
     /// The task's paraphrases, in the order `language:paraphrase=K` numbers them from 1.
     pub fn set_paraphrases(&mut self, paraphrases: Vec<String>) {
@@ -293,7 +294,7 @@ impl PyEnv {
     fn observation(&self, frame: Frame) -> Observation {
         Observation {
             frame,
-            instruction: self.current.clone(),
+            instruction: self.instruction.clone(),
         }
     }
 
@@ -308,7 +309,7 @@ impl PyEnv {
         // A reset that fails leaves no episode to step in.
         self.in_episode = false;
         let current = match spec.shift.paraphrase() {
-            None => self.instruction.clone(),
+            None => self.task_instruction.clone(),
             Some(k) => self
                 .paraphrases
                 .get(k - 1)
@@ -338,7 +339,7 @@ impl PyEnv {
             Ok::<_, EnvError>((frame, params))
         })?;
         self.shift_params = params;
-        self.current = current;
+        self.instruction = current;
         self.steps = 0;
         self.success = false;
         self.in_episode = true;

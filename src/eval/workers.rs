@@ -49,7 +49,8 @@ pub struct Job {
 pub enum Reply {
     /// Started: interpreter up, policy source valid.
     Ready,
-    Record(EpisodeRecord),
+    /// Boxed: a record is large beside `Ready` (the JSON is the same).
+    Record(Box<EpisodeRecord>),
 }
 
 /// Builds the policy for the task of a freshly built simulator.
@@ -154,7 +155,7 @@ pub fn serve(dir: &Path, worker: usize, make_policy: &PolicyFactory) -> Result<(
                 EpisodeRecord::failed(item, job.attempt, Status::Error, e.to_string(), worker)
             }
         };
-        send(&Reply::Record(record));
+        send(&Reply::Record(Box::new(record)));
     }
     Ok(())
 }
@@ -296,7 +297,7 @@ fn drive(
                     if r.status != Status::Ok {
                         retry(job);
                     }
-                    if tx.send(Msg::Record(r)).is_err() {
+                    if tx.send(Msg::Record(*r)).is_err() {
                         return Ok(());
                     }
                 }
