@@ -107,7 +107,7 @@ for m in $MODELS; do
     --out "$OUT/eval-$m"
 done
 
-# 5. The table (deltas against frozen DINOv2, `~` where the intervals overlap).
+# 5. The table (deltas against frozen DINOv2 with McNemar p-values on the shared seeds) and table2.png.
 evals=()
 for m in $MODELS; do evals+=("$OUT/eval-$m"); done
 base=dinov2

@@ -341,10 +341,10 @@ fn shards_from_the_slurm_script_merged_by_report_equal_the_unsharded_run() {
         "{text}"
     );
     assert!(text.contains("| zero | 0.0 | 0.0 |"), "{text}");
-    // The expert's ID rate, with its delta to the zero policy, 3 episodes: unresolved.
+    // The expert's ID rate, with its delta to the zero policy on the same 3 seeds: paired.
     let id = 100.0 * w["id"]["mean"].as_f64().unwrap();
     assert!(
-        text.contains(&format!("| expert | {id:.1} (~+{id:.1}) |")),
+        text.contains(&format!("| expert | {id:.1} (+{id:.1}, p=")),
         "{text}"
     );
     // The same shard twice is refused.

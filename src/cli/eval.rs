@@ -244,6 +244,7 @@ fn manifest(args: &Args, venv: Option<&Path>) -> Result<Manifest> {
         max_attempts: args.max_attempts,
         shard: args.shard.unwrap_or(Shard::WHOLE),
         record: args.record,
+        train_seed: learned.as_ref().and_then(|i| i.seed),
     })
 }
 

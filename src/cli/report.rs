@@ -1,19 +1,21 @@
 //! `storm report DIR... [--baseline NAME] --out R.md`: merge evaluation folders (shards of one
-//! evaluation, and evaluations of several visual models) into the paper's table layout (Table II
-//! with MetaWorld and LIBERO runs; Tables III / IV with MetaWorld runs alone), with deltas
-//! against the baseline and the differences the Wilson intervals cannot resolve flagged, then
-//! the same comparison per setting (`none` and each shift).
+//! evaluation, training seeds of one visual model, and evaluations of several visual models)
+//! into the paper's table layout (Table II with MetaWorld and LIBERO runs; Tables III / IV with
+//! MetaWorld runs alone), compare every row with the baseline by paired tests on the shared
+//! episode seeds, then per setting (`none` and each shift), and draw the picture `R.png`.
 
 use std::path::PathBuf;
 
 use anyhow::Result;
 
-use crate::eval::records::{read_records, Manifest};
-use crate::eval::results::{comparison_table, per_setting_table, Results};
+use crate::eval::comparison::{panels, report_markdown};
+use crate::eval::plot::write_png;
+use crate::eval::results::Results;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Evaluation folders (`storm eval --out`); shards of one evaluation are merged.
+    /// Evaluation folders (`storm eval --out`). Shards of one evaluation are merged; evaluations
+    /// with the same name of policies trained with different `--seed` become one row.
     #[arg(required = true)]
     pub dirs: Vec<PathBuf>,
     /// The row the others are compared with (a `--name` of the evaluations, e.g. dinov2).
@@ -22,6 +24,9 @@ pub struct Args {
     /// Markdown report.
     #[arg(long)]
     pub out: PathBuf,
+    /// The picture (success per setting, every row); default: --out with the extension `.png`.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
     /// Also write the merged results (one object per evaluation) as JSON.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -31,38 +36,20 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> Result<()> {
-    // Group the folders into evaluations: shards of one evaluation share everything but the shard.
-    let mut groups: Vec<Vec<(Manifest, Vec<crate::eval::records::EpisodeRecord>)>> = Vec::new();
-    for d in &args.dirs {
-        let m = Manifest::read(d)?;
-        let (records, _) = read_records(d)?;
-        match groups.iter_mut().find(|g| g[0].0.same_evaluation(&m)) {
-            Some(g) => {
-                if g.iter().any(|(o, _)| o.shard == m.shard) {
-                    anyhow::bail!(
-                        "{}: shard {} of `{}` is given twice",
-                        d.display(),
-                        m.shard,
-                        m.name
-                    );
-                }
-                g.push((m, records))
-            }
-            None => groups.push(vec![(m, records)]),
-        }
-    }
-    let results = groups
-        .iter()
-        .map(|g| Results::from_runs(g))
-        .collect::<Result<Vec<_>, _>>()?;
-    let mut md = format!("# {}\n\n", args.title);
-    md.push_str(&comparison_table(&results, args.baseline.as_deref())?);
-    md.push_str("\n## Per setting\n\n");
-    md.push_str(&per_setting_table(&results, args.baseline.as_deref()));
-    for r in &results {
-        md.push('\n');
-        md.push_str(&r.markdown().replacen("# ", "## ", 1));
-    }
+    let results = Results::from_dirs(&args.dirs)?;
+    let plot = args.plot.unwrap_or_else(|| args.out.with_extension("png"));
+    // The Markdown links the picture by a path relative to itself when it sits beside it.
+    let link = match (plot.parent(), args.out.parent()) {
+        (Some(a), Some(b)) if a == b => plot.file_name().map(|n| n.to_string_lossy().into_owned()),
+        _ => Some(plot.display().to_string()),
+    };
+    let md = report_markdown(
+        &results,
+        args.baseline.as_deref(),
+        &args.title,
+        link.as_deref(),
+    )?;
+    write_png(&panels(&results)?, &plot)?;
     crate::util::fs::atomic_write(&args.out, md.as_bytes())?;
     if let Some(j) = &args.json {
         let text = serde_json::to_string_pretty(&results)? + "\n";

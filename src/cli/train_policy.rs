@@ -39,6 +39,10 @@ pub struct Args {
     /// Total training steps (overrides optim.steps).
     #[arg(long)]
     pub steps: Option<u64>,
+    /// Training seed (overrides run.seed): initialisation, data order and dropout. Runs of one
+    /// visual model with different seeds are merged into one row by `storm report`.
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Continue the run in --out from its last checkpoint.
     #[arg(long)]
     pub resume: bool,
@@ -98,16 +102,20 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         if let Some(n) = args.val_episodes {
             c.val_episodes = n;
         }
+        if let Some(s) = args.seed {
+            c.run.seed = s;
+        }
         c
     };
     if args.resume
         && (args.visual.is_some()
             || args.module.is_some()
             || args.demos.is_some()
-            || args.val_episodes.is_some())
+            || args.val_episodes.is_some()
+            || args.seed.is_some())
     {
         bail!(
-            "--resume continues the run as configured in {}: drop --visual, --module, --demos and --val-episodes",
+            "--resume continues the run as configured in {}: drop --visual, --module, --demos, --val-episodes and --seed",
             run_dir.config_path().display()
         );
     }

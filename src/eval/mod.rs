@@ -10,8 +10,10 @@
 //! - [`records`]: the evaluation's identity (`eval.json`) and its per-episode JSON lines.
 //! - [`workers`]: episodes in child processes; crashes recorded and retried.
 //! - [`stats`]: Wilson 95% intervals.
-//! - [`results`]: per-(task, shift) rates, ID / OOD means, `results.json` / `.md`, the merged
-//!   tables of `storm report`.
+//! - [`paired`]: McNemar's exact test and the bootstrap over episode seeds.
+//! - [`results`]: per-(task, shift) rates, ID / OOD means, `results.json` / `.md`.
+//! - [`comparison`]: the merged tables of `storm report` (rows of visual models and their
+//!   training seeds, paired tests against a baseline); [`plot`]: its PNG.
 //!
 //! **Object discovery (paper §IV-A, Table I):**
 //! FG-ARI, mBO^i, mBO^c, plus CorLoc and CTRL-O's binding hits, computed exactly as the
@@ -31,12 +33,15 @@
 //! masks `(B, K, N)` to `(B, K, h, w)`, wrap them in [`SoftMasks`], and feed a
 //! [`MetricAccumulator`] together with the dataset's [`GtMasks`].
 
+pub mod comparison;
 pub mod discovery;
 pub mod io;
 pub mod kmeans;
 pub mod masks;
 pub mod metrics;
+pub mod paired;
 pub mod plan;
+pub mod plot;
 pub mod records;
 pub mod report;
 pub mod results;

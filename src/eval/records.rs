@@ -59,6 +59,10 @@ pub struct Manifest {
     pub precision: crate::nn::Precision,
     /// Videos for the first `record` episodes per (task, shift); not part of the identity.
     pub record: usize,
+    /// The learned policy's training seed (`train-policy --seed`), when its policy.json records
+    /// one; `storm report` merges evaluations of one model's training seeds into one row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_seed: Option<u64>,
 }
 
 impl Manifest {

@@ -7,16 +7,20 @@
 //! Definitions (written into every table):
 //! - ID = the mean over tasks of the success rate with shift `none`.
 //! - OOD = the mean over the shifts other than `none` of each shift's mean over tasks.
-//! - The interval of a mean is the Wilson interval of the pooled episodes (exact for the mean
-//!   when every cell has the same n, as a finished evaluation has).
+//! - The interval of the ID mean and of a setting's mean is the Wilson interval of the pooled
+//!   episodes (exact for the mean when every cell has the same n, as a finished evaluation has).
+//! - The interval of the OOD mean is a percentile bootstrap over episode seeds
+//!   ([`super::paired`]): the same seed under every shift is one draw of initial states, not
+//!   several independent episodes, so pooling the shifts' episodes would overstate n.
 //! - Only episodes that ran to their end count; crashed or raising attempts are retried and, when
 //!   every attempt failed, the episode is lost: reported, never counted as a success or a failure.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeSet, HashMap};
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use super::paired::{success_interval, Outcome};
 use super::plan::{grid, Shard};
 use super::records::{
     item_states, EpisodeRecord, ItemState, Manifest, Status, RESULTS_JSON, RESULTS_MD,
@@ -29,7 +33,9 @@ pub const ID_DEFINITION: &str = "ID = mean over tasks of the success rate withou
 pub const OOD_DEFINITION: &str =
     "OOD = mean over the visual shifts (every setting but `none`) of each shift's mean over tasks";
 pub const INTERVAL_DEFINITION: &str =
-    "intervals: Wilson 95%; for a mean, over the pooled episodes of its cells";
+    "intervals: Wilson 95% (for the ID and a setting's mean, over \
+     the pooled episodes of its cells); for OOD, a percentile bootstrap over episode seeds (each \
+     seed with all its shifts; 2000 resamples)";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Cell {
@@ -52,6 +58,22 @@ pub struct Mean {
     pub mean: Option<f64>,
     /// All episodes of those cells pooled, with its Wilson interval.
     pub pooled: Rate,
+    /// Episodes of those cells lost (every attempt crashed or raised): not in `pooled.n`.
+    #[serde(default)]
+    pub lost: usize,
+    /// For OOD: the seed-bootstrap 95% interval of `mean`, shown instead of the pooled Wilson.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bootstrap: Option<[f64; 2]>,
+}
+
+impl Mean {
+    /// The interval a table shows: the bootstrap's where there is one, else the pooled Wilson.
+    pub fn interval(&self) -> Option<(f64, f64)> {
+        match self.bootstrap {
+            Some([lo, hi]) => Some((lo, hi)),
+            None => self.pooled.lo.zip(self.pooled.hi),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -79,6 +101,16 @@ pub struct Results {
     pub ood: Option<Mean>,
     pub totals: Totals,
     pub definitions: [String; 3],
+    /// The training seed of the evaluated policy (`train-policy --seed`), when it recorded one:
+    /// evaluations of one visual model trained with different seeds merge into one report row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub train_seed: Option<u64>,
+    /// Every finished or lost episode of the grid, what paired comparisons match on.
+    #[serde(skip)]
+    pub outcomes: Vec<Outcome>,
+    /// The evaluation's manifest (of its first shard).
+    #[serde(skip)]
+    pub manifest: Option<Manifest>,
 }
 
 impl Results {
@@ -124,6 +156,23 @@ impl Results {
                 *tried.entry(r.key()).or_default() += 1;
             }
         }
+        let outcomes: Vec<Outcome> = items
+            .iter()
+            .zip(&states)
+            .filter_map(|(it, st)| {
+                let success = match st {
+                    ItemState::Done => Some(ok[&it.key()]),
+                    ItemState::Lost => None,
+                    ItemState::Todo { .. } => return None,
+                };
+                Some(Outcome {
+                    task: it.task.clone(),
+                    shift: it.shift,
+                    seed: it.seed,
+                    success,
+                })
+            })
+            .collect();
         let mut cells = Vec::new();
         for t in &m.tasks {
             for &s in &m.shifts {
@@ -172,6 +221,8 @@ impl Results {
             Mean {
                 mean: (!means.is_empty()).then(|| means.iter().sum::<f64>() / means.len() as f64),
                 pooled: pooled(ood_cells.iter().copied()),
+                lost: ood_cells.iter().map(|c| c.lost).sum(),
+                bootstrap: success_interval(&[&outcomes], |s| s != Shift::None),
             }
         });
         let totals = Totals {
@@ -200,7 +251,33 @@ impl Results {
                 OOD_DEFINITION.into(),
                 INTERVAL_DEFINITION.into(),
             ],
+            train_seed: m.train_seed,
+            outcomes,
+            manifest: Some(m.clone()),
         })
+    }
+
+    /// The results of evaluation folders (`storm eval --out`): the shards of one evaluation
+    /// (manifests equal but for the shard) are merged, in the order the folders are given.
+    pub fn from_dirs(dirs: &[std::path::PathBuf]) -> Result<Vec<Self>, EvalError> {
+        let mut groups: Vec<Vec<(Manifest, Vec<EpisodeRecord>)>> = Vec::new();
+        for d in dirs {
+            let m = Manifest::read(d)?;
+            let (records, _) = super::records::read_records(d)?;
+            match groups.iter_mut().find(|g| g[0].0.same_evaluation(&m)) {
+                Some(g) => {
+                    if g.iter().any(|(o, _)| o.shard == m.shard) {
+                        return Err(EvalError::File {
+                            path: d.clone(),
+                            message: format!("shard {} of `{}` is given twice", m.shard, m.name),
+                        });
+                    }
+                    g.push((m, records))
+                }
+                None => groups.push(vec![(m, records)]),
+            }
+        }
+        groups.iter().map(|g| Self::from_runs(g)).collect()
     }
 
     pub fn to_json(&self) -> String {
@@ -239,7 +316,7 @@ impl Results {
                     .iter()
                     .find(|c| &c.task == t && c.shift == *s)
                     .expect("one cell per task and shift");
-                md.push_str(&format!(" {} |", cell_text(&c.rate)));
+                md.push_str(&format!(" {} |", cell_text(c)));
             }
             md.push('\n');
         }
@@ -295,190 +372,51 @@ fn mean_of<'a>(cells: impl Iterator<Item = &'a Cell> + Clone) -> Mean {
     let rates: Vec<f64> = cells.clone().filter_map(|c| c.rate.rate).collect();
     Mean {
         mean: (!rates.is_empty()).then(|| rates.iter().sum::<f64>() / rates.len() as f64),
-        pooled: pooled(cells),
+        pooled: pooled(cells.clone()),
+        lost: cells.map(|c| c.lost).sum(),
+        bootstrap: None,
     }
 }
 
-fn pct(x: f64) -> String {
+/// A fraction in percent, one decimal.
+pub fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
-fn cell_text(r: &Rate) -> String {
+/// `n=…`, with the lost episodes beside it when there are any (they are not in n).
+fn n_text(n: usize, lost: usize) -> String {
+    match lost {
+        0 => format!("n={n}"),
+        l => format!("n={n}, {l} lost"),
+    }
+}
+
+fn cell_text(c: &Cell) -> String {
+    let r = &c.rate;
     match (r.rate, r.lo, r.hi) {
-        (Some(p), Some(lo), Some(hi)) => format!("{} [{}, {}] n={}", pct(p), pct(lo), pct(hi), r.n),
-        _ => "– n=0".into(),
+        (Some(p), Some(lo), Some(hi)) => format!(
+            "{} [{}, {}] {}",
+            pct(p),
+            pct(lo),
+            pct(hi),
+            n_text(r.n, c.lost)
+        ),
+        _ => format!("– {}", n_text(0, c.lost)),
     }
 }
 
-fn mean_text(m: &Mean) -> String {
-    match (m.mean, m.pooled.lo, m.pooled.hi) {
-        (Some(p), Some(lo), Some(hi)) => {
-            format!("{} [{}, {}] n={}", pct(p), pct(lo), pct(hi), m.pooled.n)
-        }
-        _ => "– n=0".into(),
+/// A mean with its interval (bootstrap or pooled Wilson), n and lost episodes.
+pub fn mean_text(m: &Mean) -> String {
+    match (m.mean, m.interval()) {
+        (Some(p), Some((lo, hi))) => format!(
+            "{} [{}, {}] {}",
+            pct(p),
+            pct(lo),
+            pct(hi),
+            n_text(m.pooled.n, m.lost)
+        ),
+        _ => format!("– {}", n_text(0, m.lost)),
     }
-}
-
-/// Display names of the simulators, in table order.
-const ENV_ORDER: [(&str, &str); 2] = [("metaworld", "MetaWorld"), ("libero", "LIBERO")];
-
-/// The table of `storm report`: one row per visual model (result name), for each simulator in
-/// the results an ID and an OOD column, each with its delta to `baseline` in points. A delta
-/// marked `~` is one the Wilson intervals cannot resolve (the two intervals overlap).
-pub fn comparison_table(results: &[Results], baseline: Option<&str>) -> Result<String, EvalError> {
-    let mut names: Vec<&str> = Vec::new();
-    for r in results {
-        if !names.contains(&r.name.as_str()) {
-            names.push(&r.name);
-        }
-    }
-    let envs: Vec<(&str, &str)> = ENV_ORDER
-        .iter()
-        .copied()
-        .filter(|(e, _)| results.iter().any(|r| r.env == *e))
-        .collect();
-    let mut by: BTreeMap<(&str, &str), &Results> = BTreeMap::new();
-    for r in results {
-        if by.insert((r.name.as_str(), r.env.as_str()), r).is_some() {
-            return Err(EvalError::Usage(format!(
-                "two evaluations of `{}` on {}: give them different names (`storm eval --name`)",
-                r.name, r.env
-            )));
-        }
-    }
-    if let Some(b) = baseline {
-        if !names.contains(&b) {
-            return Err(EvalError::Usage(format!(
-                "--baseline `{b}` is none of the merged runs ({})",
-                names.join(", ")
-            )));
-        }
-    }
-    let mut md = String::from("| Visual model |");
-    let mut rule = String::from("|---|");
-    for (_, label) in &envs {
-        md.push_str(&format!(" {label} ID ↑ | {label} OOD ↑ |"));
-        rule.push_str("---|---|");
-    }
-    md.push('\n');
-    md.push_str(&rule);
-    md.push('\n');
-    let pick = |r: &Results, ood: bool| if ood { r.ood.clone() } else { r.id.clone() };
-    let mut unresolved = false;
-    for name in &names {
-        md.push_str(&format!("| {name} |"));
-        for (env, _) in &envs {
-            for ood in [false, true] {
-                let this = by.get(&(*name, *env)).and_then(|r| pick(r, ood));
-                let base = baseline
-                    .filter(|b| b != name)
-                    .and_then(|b| by.get(&(b, *env)))
-                    .and_then(|r| pick(r, ood));
-                let text = versus(this.as_ref(), base.as_ref(), false, &mut unresolved);
-                md.push_str(&format!(" {text} |"));
-            }
-        }
-        md.push('\n');
-    }
-    md.push_str(&format!(
-        "\nSuccess rate (%). {ID_DEFINITION}; {OOD_DEFINITION}.{}{}\n",
-        match baseline {
-            Some(b) => format!(" In parentheses: the difference to {b} in points."),
-            None => String::new(),
-        },
-        if unresolved {
-            " `~`: the Wilson 95% intervals of the two rates overlap, so these episodes cannot \
-             resolve the difference."
-        } else {
-            ""
-        }
-    ));
-    Ok(md)
-}
-
-/// One cell of a comparison: `this` mean (with its pooled Wilson interval when `interval`), and
-/// its difference to `base` in points, `~`-flagged (and `unresolved` set) when the two pooled
-/// intervals overlap.
-fn versus(
-    this: Option<&Mean>,
-    base: Option<&Mean>,
-    interval: bool,
-    unresolved: &mut bool,
-) -> String {
-    let Some(t) = this else { return "–".into() };
-    let Some(x) = t.mean else { return "–".into() };
-    let own = if interval { mean_text(t) } else { pct(x) };
-    match base.and_then(|b| b.mean.map(|y| (b, y))) {
-        Some((b, y)) => {
-            let flag = if t.pooled.overlaps(&b.pooled) {
-                *unresolved = true;
-                "~"
-            } else {
-                ""
-            };
-            format!("{own} ({flag}{:+.1})", 100.0 * (x - y))
-        }
-        None => own,
-    }
-}
-
-/// The per-setting companion of [`comparison_table`]: for each simulator, one row per visual
-/// model and one column per setting (`none` and each shift, in the order the evaluations list
-/// them), each cell the mean over tasks with its pooled Wilson interval and n, and its delta to
-/// `baseline`. The OOD column of the main table averages these shift columns, which can hide a
-/// collapse under one shift behind robustness to another: this table shows which.
-pub fn per_setting_table(results: &[Results], baseline: Option<&str>) -> String {
-    let mut md = String::new();
-    let mut unresolved = false;
-    for (env, label) in ENV_ORDER {
-        let rows: Vec<&Results> = results.iter().filter(|r| r.env == env).collect();
-        if rows.is_empty() {
-            continue;
-        }
-        let mut shifts: Vec<Shift> = Vec::new();
-        for r in &rows {
-            for (s, _) in &r.per_shift {
-                if !shifts.contains(s) {
-                    shifts.push(*s);
-                }
-            }
-        }
-        md.push_str(&format!("| {label} |"));
-        for s in &shifts {
-            md.push_str(&format!(" {s} |"));
-        }
-        md.push_str("\n|---|");
-        md.push_str(&"---|".repeat(shifts.len()));
-        md.push('\n');
-        fn mean(r: &Results, s: Shift) -> Option<&Mean> {
-            r.per_shift.iter().find(|(t, _)| *t == s).map(|(_, m)| m)
-        }
-        let base = baseline.and_then(|b| rows.iter().find(|r| r.name == b));
-        for r in &rows {
-            md.push_str(&format!("| {} |", r.name));
-            for &s in &shifts {
-                let b = base.filter(|b| b.name != r.name).and_then(|b| mean(b, s));
-                let text = versus(mean(r, s), b, true, &mut unresolved);
-                md.push_str(&format!(" {text} |"));
-            }
-            md.push('\n');
-        }
-        md.push('\n');
-    }
-    md.push_str(&format!(
-        "Success rate (%) per setting: the mean over tasks [Wilson 95% interval of the pooled \
-         episodes] and n.{}{}\n",
-        match baseline {
-            Some(b) => format!(" In parentheses: the difference to {b} in points."),
-            None => String::new(),
-        },
-        if unresolved {
-            " `~`: the two intervals overlap (a difference these episodes cannot resolve)."
-        } else {
-            ""
-        }
-    ));
-    md
 }
 
 #[cfg(test)]
@@ -504,6 +442,7 @@ mod tests {
             max_attempts: 2,
             shard,
             record: 0,
+            train_seed: None,
         }
     }
 
@@ -590,7 +529,7 @@ mod tests {
         let md = r.markdown();
         // 4/4: Wilson lower bound 1 / (1 + z²/4) = 1 / 1.960365 = 0.5101, upper 1.
         assert!(
-            md.contains("| a | 100.0 [51.0, 100.0] n=4 | 66.7 [20.8, 93.9] n=3 |"),
+            md.contains("| a | 100.0 [51.0, 100.0] n=4 | 66.7 [20.8, 93.9] n=3, 1 lost |"),
             "{md}"
         );
         assert!(
@@ -598,11 +537,14 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("15 of 16 finished, 2 retried, 1 lost"), "{md}");
+        // The lost episode is shown where it dropped out of n.
+        assert!(md.contains("n=3, 1 lost |"), "{md}");
+        assert_eq!(r.ood.as_ref().unwrap().lost, 1);
         assert!(md.contains("OOD = mean over the visual shifts"), "{md}");
     }
 
     #[test]
-    fn shards_merge_to_the_whole_and_tables_flag_unresolved_deltas() {
+    fn shards_merge_to_the_whole() {
         let whole = Results::from_runs(&[(manifest("m", Shard::WHOLE), records())]).unwrap();
         let (s0, s1) = (Shard { index: 0, count: 2 }, Shard { index: 1, count: 2 });
         let g = grid(
@@ -622,45 +564,20 @@ mod tests {
             Results::from_runs(&[(manifest("m", s1), part(s1)), (manifest("m", s0), part(s0))])
                 .unwrap();
         assert_eq!(merged.cells, whole.cells);
+        // The OOD bootstrap too: it does not depend on the order the shards list episodes in.
+        assert!(whole.ood.as_ref().unwrap().bootstrap.is_some());
         assert_eq!(
             (merged.id.clone(), merged.ood.clone()),
             (whole.id.clone(), whole.ood.clone())
         );
-        // Another model: everything solved. ID 100 vs 87.5 at n = 8: intervals overlap.
-        let all: Vec<EpisodeRecord> = g
-            .iter()
-            .map(|i| ok(&i.task, i.shift, i.episode, true))
-            .collect();
-        let best = Results::from_runs(&[(manifest("best", Shard::WHOLE), all)]).unwrap();
-        let t = comparison_table(&[whole.clone(), best.clone()], Some("m")).unwrap();
-        assert!(
-            t.contains("| Visual model | MetaWorld ID ↑ | MetaWorld OOD ↑ |"),
-            "{t}"
-        );
-        assert!(t.contains("| m | 87.5 | 45.8 |"), "{t}");
-        // OOD 100 vs 45.8: 8/8 [67.6, 100] and 3/7 [15.8, 75.0] overlap too.
-        assert!(
-            t.contains("| best | 100.0 (~+12.5) | 100.0 (~+54.2) |"),
-            "{t}"
-        );
-        assert!(t.contains("cannot resolve"), "{t}");
-        // Per setting: `none` and texture as columns, means with intervals and deltas.
-        let p = per_setting_table(&[whole.clone(), best.clone()], Some("m"));
-        assert!(p.contains("| MetaWorld | none | texture |"), "{p}");
-        let (m_none, m_tex) = (&whole.per_shift[0].1, &whole.per_shift[1].1);
-        assert!(
-            p.contains(&format!(
-                "| m | {} | {} |",
-                mean_text(m_none),
-                mean_text(m_tex)
-            )),
-            "{p}"
-        );
-        assert!(
-            p.contains("| best | 100.0 [67.6, 100.0] n=8 (~+12.5) |"),
-            "{p}"
-        );
-        assert!(p.contains("difference to m"), "{p}");
-        assert!(comparison_table(&[whole], Some("x")).is_err());
+        let mut a = merged.outcomes.clone();
+        let mut b = whole.outcomes.clone();
+        for v in [&mut a, &mut b] {
+            v.sort_by_key(|o| (o.task.clone(), o.shift.to_string(), o.seed));
+        }
+        assert_eq!(a, b);
+        // 15 finished + 1 lost.
+        assert_eq!(a.len(), 16);
+        assert_eq!(a.iter().filter(|o| o.success.is_none()).count(), 1);
     }
 }

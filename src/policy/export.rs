@@ -58,6 +58,10 @@ pub struct PolicyInfo {
     pub demos: PathBuf,
     /// Training steps the weights have seen.
     pub step: u64,
+    /// The training seed (`run.seed`, `train-policy --seed`); `None` in policies written before
+    /// it was recorded.
+    #[serde(default)]
+    pub seed: Option<u64>,
 }
 
 impl PolicyInfo {

@@ -1136,6 +1136,7 @@ impl Trainer {
             demo_seeds,
             demos: demos.root.clone(),
             step,
+            seed: Some(self.cfg.run.seed),
         })
     }
 
