@@ -531,7 +531,7 @@ pub fn report_markdown(
         md.push_str(&format!(
             "\n![Success rate per setting]({p})\n\nSuccess rate per setting: the value of each \
              row (a filled marker) with its 95% interval, and each training seed's value (open \
-             circles).\n"
+             circles, for rows of several seeds).\n"
         ));
     }
     for r in results {

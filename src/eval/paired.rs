@@ -158,10 +158,10 @@ impl SeedClusters {
             }
         }
         let (mut s_sum, mut s_n) = (vec![0.0f64; self.settings], vec![0u32; self.settings]);
-        for c in 0..cells {
-            if n[c] > 0 {
-                s_sum[self.cell_setting[c]] += sum[c] / n[c] as f64;
-                s_n[self.cell_setting[c]] += 1;
+        for ((&s, &k), &setting) in sum.iter().zip(&n).zip(&self.cell_setting) {
+            if k > 0 {
+                s_sum[setting] += s / k as f64;
+                s_n[setting] += 1;
             }
         }
         let means: Vec<f64> = s_sum

@@ -78,6 +78,9 @@ fn draw_panel<DB: DrawingBackend>(
         .disable_x_mesh()
         .x_labels(0)
         .x_label_formatter(&|_| String::new())
+        .y_labels(11)
+        .y_label_formatter(&|y| format!("{y:.0}"))
+        .light_line_style(WHITE)
         .y_desc("success rate (%)")
         .label_style((FAMILY, 15))
         .axis_desc_style((FAMILY, 16))
@@ -105,9 +108,11 @@ fn draw_panel<DB: DrawingBackend>(
                 colour.stroke_width(2),
             ))
         }))?;
+        // One open circle per training seed, when there are several (one would repeat the mean).
         chart.draw_series(points.iter().flat_map(|(x, s)| {
             s.per_seed
                 .iter()
+                .filter(|_| s.per_seed.len() > 1)
                 .map(move |v| Circle::new((*x + 0.04, 100.0 * v), 4, colour.stroke_width(1)))
         }))?;
         chart
