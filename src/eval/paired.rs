@@ -51,7 +51,8 @@ impl Outcome {
 pub fn binomial_two_sided_half(k: usize, n: usize) -> f64 {
     assert!(k <= n, "{k} successes out of {n}");
     let k = k.min(n - k);
-    if n == 0 || 2 * k >= n {
+    // k = n/2, or k = (n − 1)/2 for odd n: the two tails cover every outcome, p = 1 exactly.
+    if 2 * k + 1 >= n {
         return 1.0;
     }
     // Terms relative to the largest one, pmf(k) (k < n/2, so the pmf rises up to k), summed from
