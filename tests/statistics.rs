@@ -259,7 +259,7 @@ fn report_pairs_counts_lost_episodes_and_merges_training_seeds() {
     assert!(!md.contains('~'), "{md}");
     // The paired table in full, and the per-setting cell with its lost episode.
     assert!(
-        md.contains(&format!("| m (MetaWorld) | OOD | 7 | 4 | 5 | 1 | +58.3 [")),
+        md.contains("| m (MetaWorld) | OOD | 7 | 4 | 5 | 1 | +58.3 ["),
         "{md}"
     );
     assert!(

@@ -90,6 +90,9 @@ pub fn quantile(sorted: &[f64], q: f64) -> f64 {
     sorted[lo] + (h - lo as f64) * (sorted[hi] - sorted[lo])
 }
 
+/// A (task, setting) cell, keyed (setting name, task) so that cells sort by setting.
+type CellKey<'a> = (String, &'a str);
+
 /// Values observed per (task, setting, episode seed), for the statistic "mean over settings of
 /// the mean over tasks of the mean over the cell's episodes" (cells without episodes and
 /// settings without cells are left out of their means, as the results tables do).
@@ -106,16 +109,15 @@ impl SeedClusters {
     /// From `(task, setting, seed, value)` observations in any order: cells, settings and seeds
     /// are put in a canonical order, so the same observations give the same numbers.
     pub fn new<'a>(obs: impl IntoIterator<Item = (&'a str, Shift, u64, f64)>) -> Self {
-        let mut by_seed: BTreeMap<u64, Vec<((String, &'a str), f64)>> = BTreeMap::new();
+        let mut by_seed: BTreeMap<u64, Vec<(CellKey<'a>, f64)>> = BTreeMap::new();
         for (task, shift, seed, v) in obs {
             by_seed
                 .entry(seed)
                 .or_default()
                 .push(((shift.to_string(), task), v));
         }
-        let cells: BTreeSet<(String, &str)> =
-            by_seed.values().flatten().map(|(c, _)| c.clone()).collect();
-        let cell_index: HashMap<(String, &str), usize> = cells
+        let cells: BTreeSet<CellKey> = by_seed.values().flatten().map(|(c, _)| c.clone()).collect();
+        let cell_index: HashMap<CellKey, usize> = cells
             .iter()
             .cloned()
             .enumerate()
