@@ -36,6 +36,10 @@ pub struct Args {
     pub val_episodes: Option<usize>,
     #[command(flatten)]
     pub run: super::RunArgs,
+    /// Training seed (overrides run.seed): initialisation, data order and dropout. Runs of one
+    /// visual model with different seeds are merged into one row by `storm report`.
+    #[arg(long)]
+    pub seed: Option<u64>,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
@@ -72,6 +76,9 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         }
         if let Some(n) = args.val_episodes {
             c.val_episodes = n;
+        }
+        if let Some(s) = args.seed {
+            c.run.seed = s;
         }
     };
     let adjust = |c: &mut PolicyTrainConfig| {
