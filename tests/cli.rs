@@ -173,7 +173,7 @@ fn cli_errors_are_clear() {
         "--model",
         &model,
         "--kind",
-        "sam",
+        "resnet",
         "--input",
         &golden,
         "--out",
