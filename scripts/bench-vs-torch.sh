@@ -12,7 +12,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 export CANDLE_NUM_THREADS=${CANDLE_NUM_THREADS:-1}
 THREADS=${THREADS:-2}
-py=${TORCH_PYTHON:-.venv-torch/bin/python} # or TORCH_PYTHON=/path/to/venv/bin/python
+py=.venv-torch/bin/python
 [[ -x "$py" ]] || { echo "bench-vs-torch: no $py (run scripts/setup-torch.sh)" >&2; exit 1; }
 bins=("$@")
 [[ ${#bins[@]} -gt 0 ]] || bins=(target/release/storm)

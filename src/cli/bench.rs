@@ -57,7 +57,7 @@ pub struct Args {
     #[arg(long)]
     pub module: Option<std::path::PathBuf>,
     /// policy-step: visual models, comma-separated.
-    #[arg(long, default_value = "storm,storm-frozen,dinov2,dinov2-ft,state,none")]
+    #[arg(long, default_value = "storm,storm-frozen,dinov2,state,none")]
     pub visual: String,
     #[command(flatten)]
     pub compute: super::ComputeArgs,

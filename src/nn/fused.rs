@@ -88,7 +88,40 @@ fn for_blocks(out: &mut [f32], block: usize, f: impl Fn(usize, &mut [f32]) + Syn
         .for_each(|(i, chunk)| f(i * per_task, chunk));
 }
 
-use super::simd::{dot, sum};
+/// Sum with eight independent accumulators, which the compiler keeps in one SIMD register
+/// (a single running sum is a serial dependency chain it may not reorder).
+#[inline]
+fn sum(xs: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let mut chunks = xs.chunks_exact(8);
+    for c in &mut chunks {
+        for i in 0..8 {
+            acc[i] += c[i];
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().sum();
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `Σ aᵢ bᵢ` with the same eight-lane accumulation as [`sum`].
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let mut ca = a.chunks_exact(8);
+    let mut cb = b.chunks_exact(8);
+    for (x, y) in (&mut ca).zip(&mut cb) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    acc.iter().sum::<f32>() + tail
+}
 
 /// `(outer, n, inner)`: the shape seen as blocks of `n` rows of `inner` elements, reduced over n.
 fn split_at_dim(shape: &Shape, dim: usize) -> (usize, usize, usize) {
@@ -148,8 +181,12 @@ impl CustomOp1 for Softmax {
 /// One block `(n, inner)`: softmax over the n rows for each of the `inner` columns.
 fn softmax_block(x: &[f32], y: &mut [f32], inner: usize) {
     if inner == 1 {
-        y.copy_from_slice(x);
-        super::simd::softmax_row(y);
+        let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        for (yi, &xi) in y.iter_mut().zip(x) {
+            *yi = (xi - m).exp();
+        }
+        let r = 1.0 / sum(y);
+        y.iter_mut().for_each(|v| *v *= r);
         return;
     }
     // Columns side by side: each pass is a contiguous, vectorisable loop over `inner`.
@@ -162,7 +199,7 @@ fn softmax_block(x: &[f32], y: &mut [f32], inner: usize) {
     let mut s = vec![0f32; inner];
     for (yr, xr) in y.chunks_exact_mut(inner).zip(x.chunks_exact(inner)) {
         for j in 0..inner {
-            let e = super::simd::exp(xr[j] - m[j]);
+            let e = (xr[j] - m[j]).exp();
             yr[j] = e;
             s[j] += e;
         }
@@ -426,24 +463,29 @@ const GELU_TANH_C: f32 = 0.044_715;
 const QUICK: f32 = 1.702;
 
 impl Gelu {
-    #[inline(always)]
+    #[inline]
     fn f(self, x: f32) -> f32 {
         match self {
-            Gelu::Erf => x * super::simd::normal_cdf(x),
+            Gelu::Erf => {
+                0.5 * x
+                    * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2))
+            }
             Gelu::Tanh => {
                 0.5 * x * (1.0 + (SQRT_2_OVER_PI * x * (1.0 + GELU_TANH_C * x * x)).tanh())
             }
-            Gelu::Quick => x / (1.0 + super::simd::exp(-QUICK * x)),
+            Gelu::Quick => x / (1.0 + (-QUICK * x).exp()),
         }
     }
 
     /// d/dx of [`Self::f`].
-    #[inline(always)]
+    #[inline]
     fn df(self, x: f32) -> f32 {
         match self {
             Gelu::Erf => {
                 // Φ(x) + x φ(x), φ the standard normal density.
-                super::simd::normal_cdf(x) + x * super::simd::exp(-0.5 * x * x) * 0.398_942_3
+                let cdf = 0.5
+                    * (1.0 + candle_core::cpu::erf::erf_f32(x * std::f32::consts::FRAC_1_SQRT_2));
+                cdf + x * (-0.5 * x * x).exp() * 0.398_942_3
             }
             Gelu::Tanh => {
                 let u = SQRT_2_OVER_PI * x * (1.0 + GELU_TANH_C * x * x);
@@ -452,7 +494,7 @@ impl Gelu {
                 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du
             }
             Gelu::Quick => {
-                let s = 1.0 / (1.0 + super::simd::exp(-QUICK * x));
+                let s = 1.0 / (1.0 + (-QUICK * x).exp());
                 s + QUICK * x * s * (1.0 - s)
             }
         }
@@ -503,11 +545,8 @@ impl CustomOp1 for GeluOp {
         let kind = self.0;
         map_elementwise(&mut out, |start, o| {
             let x = &x[start..start + o.len()];
-            // One loop per kind, each vectorised (the match hoisted out of the loop).
-            match kind {
-                Gelu::Erf => super::simd::map(x, o, |v| Gelu::Erf.f(v)),
-                Gelu::Tanh => super::simd::map(x, o, |v| Gelu::Tanh.f(v)),
-                Gelu::Quick => super::simd::map(x, o, |v| Gelu::Quick.f(v)),
+            for (v, &xi) in o.iter_mut().zip(x) {
+                *v = kind.f(xi);
             }
         });
         Ok((CpuStorage::F32(out), l.shape().clone()))
@@ -542,10 +581,8 @@ impl CustomOp2 for GeluBwd {
         map_elementwise(&mut out, |start, o| {
             let range = start..start + o.len();
             let (x, g) = (&x[range.clone()], &g[range]);
-            match kind {
-                Gelu::Erf => super::simd::map2(x, g, o, |v, gi| gi * Gelu::Erf.df(v)),
-                Gelu::Tanh => super::simd::map2(x, g, o, |v, gi| gi * Gelu::Tanh.df(v)),
-                Gelu::Quick => super::simd::map2(x, g, o, |v, gi| gi * Gelu::Quick.df(v)),
+            for ((v, &xi), &gi) in o.iter_mut().zip(x).zip(g) {
+                *v = gi * kind.df(xi);
             }
         });
         Ok((CpuStorage::F32(out), l1.shape().clone()))

@@ -8,7 +8,6 @@
 
 pub mod attention;
 pub mod fused;
-pub mod fused_attention;
 pub mod gru;
 pub mod init;
 pub mod interp;
@@ -16,7 +15,6 @@ pub mod matmul;
 pub mod mlp;
 pub mod norm;
 pub mod precision;
-pub mod simd;
 pub mod transformer;
 
 pub use matmul::matmul;

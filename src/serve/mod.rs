@@ -1,4 +1,4 @@
-//! Level 5 (beside `eval`): `storm serve`, a trained policy over openpi's websocket policy
+//! Level 5: `storm serve` (beside `eval`), a trained policy over openpi's websocket policy
 //! protocol, the one `openpi_client.websocket_client_policy.WebsocketClientPolicy` speaks
 //! (openpi-client 0.1.2 on PyPI):
 //!
