@@ -139,8 +139,10 @@ impl Server {
                                 return;
                             }
                         };
-                    let _ = ready.send(Ok(()));
+                    // Idle before ready: once every worker is ready, accept may hand out all
+                    // of them (the other order refused a client now and then with 503).
                     idle.fetch_add(1, Ordering::SeqCst);
+                    let _ = ready.send(Ok(()));
                     loop {
                         let stream = match rx.lock().expect("worker queue").recv() {
                             Ok(s) => s,
