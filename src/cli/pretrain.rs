@@ -43,12 +43,8 @@ pub struct Args {
 pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Result<()> {
     let run_dir = RunDir::new(&args.out);
     let adjust = |c: &mut PretrainConfig| {
-        if let Some(s) = args.run.steps {
-            c.optim.steps = s;
-        }
-        if let Some(p) = args.precision.precision {
-            c.run.precision = p;
-        }
+        args.run
+            .adjust(args.precision.precision, &mut c.optim, &mut c.run)
     };
     let start = start_run(
         &run_dir,

@@ -16,6 +16,24 @@ pub struct RunArgs {
     pub stop_at: Option<u64>,
 }
 
+impl RunArgs {
+    /// What a run may change when it starts or resumes: the total steps (`--steps`) and the
+    /// precision (`--precision`), onto its `[optim]` and `[run]` sections.
+    pub fn adjust(
+        &self,
+        precision: Option<crate::nn::Precision>,
+        optim: &mut crate::train::run::OptimConfig,
+        run: &mut crate::train::run::RunConfig,
+    ) {
+        if let Some(s) = self.steps {
+            optim.steps = s;
+        }
+        if let Some(p) = precision {
+            run.precision = p;
+        }
+    }
+}
+
 /// Cameras, frame size, render recipe and horizon of the episodes a command plays (`storm
 /// rollout`, `storm eval`); unset, a trained policy's camera and size, else the simulator's.
 #[derive(Debug, Clone, Default, clap::Args)]

@@ -82,12 +82,8 @@ pub fn run(args: Args, device: &Device, venv: Option<&std::path::Path>) -> Resul
         }
     };
     let adjust = |c: &mut PolicyTrainConfig| {
-        if let Some(s) = args.run.steps {
-            c.optim.steps = s;
-        }
-        if let Some(p) = args.precision.precision {
-            c.run.precision = p;
-        }
+        args.run
+            .adjust(args.precision.precision, &mut c.optim, &mut c.run)
     };
     let start = start_run(
         &run_dir,
