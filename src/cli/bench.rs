@@ -267,12 +267,14 @@ fn policy_step(args: Args, device: &Device) -> Result<()> {
             .collect();
         let mut t = Trainer::new(&cfg, &demos, &models, &mc, module, &nouns, device)?;
         let (mut noise, mut drop) = (Rng::new(1), Rng::new(2));
+        // The schedule's peak rate: a step's cost does not depend on it.
+        let lr = cfg.optim.schedule.lr;
         let b = cfg.optim.batch_size.min(demos.index.len());
         let idx: Vec<usize> = (0..b).map(|i| i * demos.index.len() / b).collect();
-        t.step(&demos, &idx, 0, &mut noise, &mut drop)?; // warm-up
+        t.step(&demos, &idx, 0, lr, &mut noise, &mut drop)?; // warm-up
         let t0 = Instant::now();
         for i in 0..args.iters {
-            t.step(&demos, &idx, 1 + i as u64, &mut noise, &mut drop)?;
+            t.step(&demos, &idx, 1 + i as u64, lr, &mut noise, &mut drop)?;
         }
         let per = t0.elapsed().as_secs_f64() / args.iters as f64;
         println!("| {v} | {b} | {:.0} | {:.2} |", per * 1e3, 1.0 / per);

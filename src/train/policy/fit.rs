@@ -143,7 +143,7 @@ impl TrainStep for Stage2<'_> {
         &mut self,
         idx: &[usize],
         step: u64,
-        _lr: f64,
+        lr: f64,
         rngs: &mut PolicyRngs,
     ) -> Result<PolicyStepStats> {
         // The cursor walks the training windows (all of them without held-out episodes, so
@@ -153,6 +153,7 @@ impl TrainStep for Stage2<'_> {
             self.demos,
             &idx,
             step,
+            lr,
             &mut rngs.noise_rng,
             &mut rngs.dropout_rng,
         )

@@ -27,7 +27,6 @@ use crate::slots::{noun_rng, LossConfig, SlotInit, SlotsConfig, StormModule};
 use crate::train::clip_grad::clip_grad_norm;
 use crate::train::optim::AdamW;
 use crate::train::run::{new_adamw, Trained};
-use crate::train::schedule::warmup_cosine;
 use crate::util::rng::Rng;
 use crate::viz::Recorder;
 
@@ -531,17 +530,17 @@ impl Trainer {
         }
     }
 
-    /// One update of both models.
+    /// One update of both models at the policy's learning rate `lr` (the schedule's, from the
+    /// loop); the visual model's follows it ([`PolicyTrainConfig::visual_lr`]).
     pub fn step(
         &mut self,
         demos: &Demos,
         idx: &[usize],
         step: u64,
+        lr: f64,
         state_noise: &mut Rng,
         dropout_rng: &mut Rng,
     ) -> Result<PolicyStepStats> {
-        let total = self.cfg.optim.steps;
-        let lr = warmup_cosine(&self.cfg.optim.schedule, step, total);
         let batch = self.batch(demos, idx)?;
         let (loss, refine) = self.losses(demos, &batch, step, state_noise, dropout_rng)?;
         let (mut g, r) = self.gradients(&loss, refine.as_ref())?;
